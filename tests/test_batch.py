@@ -23,7 +23,9 @@ def test_random_batch_is_consistent():
         # Edges never cross samples.
         assert torch.equal(batch.lanes_batch[edges[0]], batch.lanes_batch[edges[1]])
     # Every future step is labelled on exactly one lane vector per sample.
-    per_sample = torch.zeros(B, FUTURE_STEPS).index_add_(0, batch.vec_batch, batch.vec_label.float())
+    per_sample = torch.zeros(B, FUTURE_STEPS).index_add_(
+        0, batch.vec_batch, batch.vec_label.float()
+    )
     assert torch.equal(per_sample, torch.ones(B, FUTURE_STEPS))
     assert bool(batch.cand_mask[torch.arange(B), batch.cand_label].all())
 

@@ -16,7 +16,9 @@ def _quaternion(yaw: float) -> list[float]:
 
 def test_matches_devkit_both_ways():
     rng = np.random.default_rng(0)
-    poses = np.column_stack([rng.uniform(100, 900, 6), rng.uniform(100, 900, 6), rng.uniform(-3.1, 3.1, 6)])
+    poses = np.column_stack(
+        [rng.uniform(100, 900, 6), rng.uniform(100, 900, 6), rng.uniform(-3.1, 3.1, 6)]
+    )
     local = rng.normal(0, 20, (6, 12, 2))
     ours = local_to_global(torch.tensor(local), torch.tensor(poses)).numpy()
     for b in range(6):

@@ -1,0 +1,5 @@
+"""The generator's error type: one clear line naming what is wrong and how to fix it."""
+
+
+class WorldError(ValueError):
+    """Bad input to the synthetic world generator (preset, seed, output folder)."""
