@@ -1,0 +1,221 @@
+"""Sampler benchmark: time and mean risk of every sampler at nuScenes val scale.
+
+    .venv/bin/python bench/bench_samplers.py [--agents 9041 --proposals 120 --k 10 --repeats 3]
+                                             [--loop-agents 200] [--json out.json] [--quick]
+
+Proposals are synthetic but realistic (sampling/synthetic.py: 12 members x 10 modes around
+2-4 route modes, member-specific biases, softmax weights). All samplers run side by side in
+one process on the same data and thread setting. The paper's Algorithm 1 run agent by agent
+in a Python loop is timed on a subset (--loop-agents) and extrapolated linearly to all
+agents (the loop's cost per agent does not depend on the number of agents). Risk is
+E_q[minADE_k] (sampling.expected_risk), averaged over agents.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sampling import expected_risk, get_sampler  # noqa: E402
+from sampling.paper import paper_loop, random_init  # noqa: E402
+from sampling.synthetic import synthetic_proposals  # noqa: E402
+
+MODES_PER_MEMBER = 10
+
+# (row label, sampler name, options)
+SAMPLERS = [
+    ("MBRM default (ours)", "mbrm", {}),
+    ("MBRM default, 3 restarts, tol 1e-4", "mbrm", {"restarts": 3, "tol": 1e-4}),
+    ("MBRM paper mode (batched)", "mbrm", {"mode": "paper"}),
+    ("NMS+KMeans", "nms_kmeans", {}),
+    ("KMeans", "kmeans", {}),
+    ("Top-k", "topk", {}),
+    ("Categorical", "categorical", {}),
+    ("Uniform", "uniform", {}),
+]
+
+
+def _time(fn, repeats: int):
+    """Median wall and CPU (process) seconds over repeats, and the last output.
+
+    On a shared machine wall time mostly measures the neighbours; with one torch thread the
+    process CPU time is the cost of the work itself, so ratios are taken from CPU time."""
+    walls, cpus, out = [], [], None
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        out = fn()
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+    return statistics.median(walls), statistics.median(cpus), out
+
+
+def run_benchmark(
+    agents: int = 9041,
+    proposals: int = 120,
+    k: int = 10,
+    repeats: int = 3,
+    loop_agents: int = 200,
+    seed: int = 0,
+    log=print,
+) -> dict:
+    """Run every sampler once per repeat on the same synthetic set; return a results dict."""
+    if proposals % MODES_PER_MEMBER:
+        raise ValueError(f"--proposals must be a multiple of {MODES_PER_MEMBER} (members x modes)")
+    traj, weight = synthetic_proposals(
+        agents, proposals // MODES_PER_MEMBER, MODES_PER_MEMBER, seed=seed
+    )
+    rows, risks = [], {}
+    for label, name, options in SAMPLERS:
+        sampler = get_sampler(name, seed=seed, **options)
+        wall, cpu, selection = _time(lambda s=sampler: s(traj, weight, k), repeats)
+        risk = expected_risk(selection.traj, traj, weight)
+        risks[label] = risk
+        rows.append(
+            {
+                "method": label,
+                "sampler": name,
+                "options": options,
+                "wall_seconds": wall,
+                "cpu_seconds": cpu,
+                "mean_risk": float(risk.mean()),
+                "timed_agents": agents,
+            }
+        )
+        log(f"{label:40s} wall {wall:9.2f} s  cpu {cpu:9.2f} s  risk {float(risk.mean()):.4f}")
+
+    # Algorithm 1 agent by agent, on a subset, from the same initialisation as paper mode.
+    n = min(loop_agents, agents)
+    init = random_init(traj[:n], weight[:n], k, seed)
+    paper_loop(
+        traj[:1], weight[:1], k, steps=2, init=init[:1]
+    )  # warm-up: torch.optim's lazy imports
+    wall, cpu, loop_traj = _time(
+        lambda: paper_loop(traj[:n], weight[:n], k, seed=seed, init=init), 1
+    )
+    loop_risk = expected_risk(loop_traj, traj[:n], weight[:n])
+    scale = agents / n
+    rows.insert(
+        2,
+        {
+            "method": f"Paper Alg. 1, per-agent loop (timed on {n} agents, x{scale:.1f})",
+            "sampler": "paper_loop",
+            "options": {},
+            "wall_seconds": wall * scale,
+            "cpu_seconds": cpu * scale,
+            "mean_risk": float(loop_risk.mean()),
+            "timed_agents": n,
+        },
+    )
+    log(f"paper loop ({n} agents): wall {wall:.2f} s cpu {cpu:.2f} s -> x{scale:.1f} extrapolated")
+
+    by = {r["method"]: r for r in rows}
+    paper, ours = by["MBRM paper mode (batched)"], by["MBRM default (ours)"]
+    paper_risk, our_risk = risks["MBRM paper mode (batched)"], risks["MBRM default (ours)"]
+    summary = {
+        "loop_over_batched_paper": by[rows[2]["method"]]["cpu_seconds"] / paper["cpu_seconds"],
+        "paper_over_default": paper["cpu_seconds"] / ours["cpu_seconds"],
+        "loop_over_batched_paper_wall": rows[2]["wall_seconds"] / paper["wall_seconds"],
+        "paper_over_default_wall": paper["wall_seconds"] / ours["wall_seconds"],
+        "default_risk_minus_paper_risk": float(our_risk.mean() - paper_risk.mean()),
+        "fraction_agents_default_le_paper": float((our_risk <= paper_risk + 1e-6).float().mean()),
+        "loop_subset_risk": float(loop_risk.mean()),
+        "batched_paper_risk_on_loop_subset": float(paper_risk[:n].mean()),
+    }
+    return {
+        "config": {
+            "agents": agents,
+            "proposals": proposals,
+            "k": k,
+            "T": traj.shape[2],
+            "repeats": repeats,
+            "loop_agents": n,
+            "seed": seed,
+            "torch_threads": torch.get_num_threads(),
+            "cpu_count": os.cpu_count(),
+            "torch": torch.__version__,
+        },
+        "rows": rows,
+        "summary": summary,
+    }
+
+
+def markdown(result: dict) -> str:
+    cfg, s = result["config"], result["summary"]
+    lines = [
+        f"Samplers, {cfg['agents']} agents x {cfg['proposals']} proposals, k={cfg['k']}, T={cfg['T']}, "
+        f"{cfg['torch_threads']} torch thread(s), median of {cfg['repeats']} repeat(s); "
+        "ratios from process CPU time",
+        "",
+        "| method | CPU time (s) | wall time (s) | mean E_q[minADE_k] |",
+        "|---|---:|---:|---:|",
+    ]
+    lines += [
+        f"| {r['method']} | {r['cpu_seconds']:.2f} | {r['wall_seconds']:.2f} | {r['mean_risk']:.4f} |"
+        for r in result["rows"]
+    ]
+    lines += [
+        "",
+        f"- per-agent loop / batched paper mode: {s['loop_over_batched_paper']:.1f}x CPU time "
+        f"({s['loop_over_batched_paper_wall']:.1f}x wall)",
+        f"- batched paper mode / default mode: {s['paper_over_default']:.1f}x CPU time "
+        f"({s['paper_over_default_wall']:.1f}x wall)",
+        f"- default risk - paper risk: {s['default_risk_minus_paper_risk']:+.4f} "
+        f"(default <= paper on {100 * s['fraction_agents_default_le_paper']:.1f}% of agents)",
+        f"- loop subset: loop risk {s['loop_subset_risk']:.4f} vs batched paper mode "
+        f"{s['batched_paper_risk_on_loop_subset']:.4f} on the same agents and initialisation",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--agents", type=int, default=9041)
+    parser.add_argument("--proposals", type=int, default=120)
+    parser.add_argument("--k", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--loop-agents", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch threads (default: torch's)"
+    )
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument(
+        "--quick", action="store_true", help="small sizes: 256 agents, 1 repeat, 8 loop agents"
+    )
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.quick:
+        args.agents, args.repeats, args.loop_agents = 256, 1, 8
+    result = run_benchmark(
+        args.agents,
+        args.proposals,
+        args.k,
+        args.repeats,
+        args.loop_agents,
+        args.seed,
+        log=lambda m: print(m, file=sys.stderr, flush=True),
+    )
+    print(markdown(result))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(
+            "w", dir=args.json.parent, delete=False, suffix=".tmp"
+        ) as f:
+            json.dump(result, f, indent=2)
+        os.replace(f.name, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,9 @@
+# Fig. 2: 1..max_members_per_family seeds of each family pooled (30..180 proposals with
+# N = 10), Top-k and MBRM, relative to the base (one PGP member with Top-k).
+name: proposal_sweep
+default_name: proposal_sweep
+families: [lapred, laformer, pgp]
+variant: deterministic
+max_members_per_family: 6    # fewer seeds on disk: the sweep stops there and says so
+methods: [topk, mbrm]
+base: {model: pgp, seed: 0, method: topk}

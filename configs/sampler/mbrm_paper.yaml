@@ -1,0 +1,10 @@
+# MBRM as in the paper (Algorithm 1): random init, Adam lr 0.1, 256 steps, batched.
+_target_: sampling.get_sampler
+name: mbrm
+mode: paper
+risk: ade
+steps: 256
+lr: 0.1
+init: proposals
+init_noise: 0.5
+seed: 0

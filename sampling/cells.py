@@ -1,0 +1,62 @@
+"""Probabilities of a selection: the q-mass of each selected trajectory's cell.
+
+A proposal belongs to the cell of the selected trajectory nearest to it under the
+sampler's distance (ADE unless the sampler says otherwise); ties go to the earlier
+selected trajectory (torch.argmin returns the first minimum), so the result is
+deterministic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from sampling.risk import agent_chunks, pairwise_ade
+from sampling.types import Selection
+
+Distance = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # ([A,S,T,2], [A,k,T,2]) -> [A,S,k]
+
+
+def gather_traj(traj: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """traj [A,S,T,2] at proposal indices [A,k] -> [A,k,T,2]."""
+    rows = torch.arange(traj.shape[0], device=traj.device)[:, None]
+    return traj[rows, index]
+
+
+def cell_masses(
+    selected: torch.Tensor,
+    traj: torch.Tensor,
+    weight: torch.Tensor,
+    distance: Distance = pairwise_ade,
+) -> torch.Tensor:
+    """q-mass won by each selected trajectory: [A,k] (rows sum to the agent's total weight)."""
+    k = selected.shape[1]
+    masses = []
+    with torch.no_grad():
+        for sl in agent_chunks(traj.shape[0], traj.shape[1] * k * traj.shape[2]):
+            winner = distance(traj[sl], selected[sl]).argmin(-1)
+            m = torch.zeros(winner.shape[0], k, dtype=weight.dtype, device=weight.device)
+            masses.append(m.scatter_add_(1, winner, weight[sl]))
+    return torch.cat(masses)
+
+
+def finalise(
+    selected: torch.Tensor,
+    traj: torch.Tensor,
+    weight: torch.Tensor,
+    distance: Distance = pairwise_ade,
+    keep_order: bool = False,
+) -> Selection:
+    """Build the Selection: probabilities are cell masses, sorted descending.
+
+    keep_order=False: trajectories are reordered to follow their masses.
+    keep_order=True (ordered selections): the optimised order is kept and the sorted
+    masses are handed out along it, so that ranking by prob reproduces that order.
+    """
+    masses = cell_masses(selected, traj, weight, distance)
+    prob, order = masses.sort(dim=-1, descending=True, stable=True)
+    if not keep_order:
+        selected = selected.gather(1, order[:, :, None, None].expand_as(selected))
+    prob = prob / prob.sum(-1, keepdim=True).clamp_min(torch.finfo(prob.dtype).tiny)
+    return Selection(traj=selected.detach(), prob=prob)

@@ -1,0 +1,256 @@
+"""evaluate.py end to end on fabricated members (no training): tables, schema, safety."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+
+import evaluate
+from ensemble.errors import EnsembleError, MissingMemberError, ProposalFileError, ResultsExistError
+from ensemble.fabricate import fabricate_world
+from ensemble.tables import ROW_KEYS
+
+REPO = Path(__file__).resolve().parents[1]
+# Small but complete: every code path of Table I, a fraction of the sampler cost.
+FAST = [
+    "offroad=false",
+    "samplers=[uniform,topk,kmeans,nms_kmeans,mbrm]",
+    "nms_grid=[1.0,3.0]",
+    "figure1.count=2",
+]
+CHEAP = FAST[:1] + [
+    "samplers=[topk]",
+    "oracle=false",
+    "nms_threshold=2.0",
+    "member_weights.fit=false",
+    "figure1.enabled=false",
+]
+
+
+def make_cfg(root: Path, *overrides: str):
+    with initialize_config_dir(str(evaluate.CONFIG_DIR), version_base="1.3"):
+        return compose("evaluate", overrides=[f"paths.root={root}", *overrides])
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> tuple[Path, dict]:
+    root = tmp_path_factory.mktemp("eval-root")
+    made = fabricate_world(root, agents=12, seeds=4, dropout_passes=3)
+    return root, made
+
+
+def test_table1_writes_the_documented_tables(world):
+    root, made = world
+    final = evaluate.run(make_cfg(root, *FAST, "k=[1,5]", "tune_max_agents=6"))
+    assert final == root / "results" / "table1-4x_mixed"
+    assert (final / "figures" / "fig1.png").stat().st_size > 10_000
+    results = json.loads((final / "results.json").read_text())
+    assert results["name"] == "table1-4x_mixed"
+    assert {"name", "config", "members", "rows"} <= set(results)
+    assert len(results["members"]) == 12
+    assert results["config"]["ensemble"]["name"] == "4x_mixed"
+    rows = results["rows"]
+    for row in rows:
+        assert set(ROW_KEYS) <= set(row)
+        assert row["offroad"] is None  # offroad=false
+    by = {(r["method"], r["ensemble"], r["k"]): r for r in rows}
+    assert {r["k"] for r in rows} == {1, 5}
+    for k in (1, 5):
+        for method in ("uniform", "topk", "kmeans", "nms_kmeans", "mbrm"):
+            row = by[(method, "4x_mixed", k)]
+            assert row["minADE"] <= row["minFDE"] + 1e-9
+            assert row["true_minADE"] is not None  # the fabricated targets carry oracle futures
+        for family in ("lapred", "laformer", "pgp"):
+            assert by[("topk", family, k)]["seeds"] == [0, 1, 2, 3]
+            assert by[("topk", family, k)]["minADE_std"] >= 0
+        assert by[("oracle", "true distribution", k)]["true_minADE"] is not None
+        assert float(results["nms_threshold"][str(k)]) in (1.0, 3.0)
+        tried = results["nms_tuning"]["minADE"][f"k={k}"]  # threshold -> train_val minADE_k
+        assert results["nms_threshold"][str(k)] == float(min(tried, key=tried.get))
+        assert ("mbrm (fitted member weights)", "4x_mixed", k) in by
+    assert results["nms_tuning"]["split"] == "train_val"
+    assert results["nms_tuning"]["agents"] == 6
+    assert abs(sum(results["member_weights"].values()) - 1) < 1e-6
+    # The fabricated members over-trust "straight": Top-k collapses, MBRM covers the turns.
+    assert by[("mbrm", "4x_mixed", 5)]["minADE"] < by[("topk", "4x_mixed", 5)]["minADE"]
+    # The table's Top-5 numbers equal an independent recomputation from the files.
+    targets = made["val"]
+    trajs, weights = [], []
+    for member in results["members"]:
+        with np.load(member["path"]) as archive:
+            trajs.append(archive["traj"][:, 0])
+            weights.append(archive["prob"][:, 0] / 12)
+    traj, weight = np.concatenate(trajs, 1), np.concatenate(weights, 1)
+    top = np.argsort(-weight, axis=1, kind="stable")[:, :5]
+    chosen = np.take_along_axis(traj, top[:, :, None, None], axis=1)
+    ade = np.linalg.norm(chosen - targets.gt[:, None], axis=-1).mean(-1).min(1).mean()
+    assert by[("topk", "4x_mixed", 5)]["minADE"] == pytest.approx(ade, rel=1e-4)
+    # Text tables: one markdown line per (ensemble, method), one CSV line per row.
+    table = (final / "table.md").read_text()
+    assert "| 4x_mixed | mbrm |" in table and "| pgp | topk |" in table
+    assert len((final / "table.csv").read_text().strip().splitlines()) == len(rows) + 1
+
+
+def test_results_are_never_overwritten_without_force(world, tmp_path):
+    root, _ = world
+    cfg = make_cfg(root, *CHEAP, "name=keep", "k=[1,5]")
+    first = evaluate.run(cfg)
+    before = (first / "results.json").read_text()
+    with pytest.raises(ResultsExistError, match="force=true"):
+        evaluate.run(make_cfg(root, *CHEAP, "name=keep", "k=[1]"))
+    assert (first / "results.json").read_text() == before
+    evaluate.run(make_cfg(root, *CHEAP, "name=keep", "k=[1]", "force=true"))
+    replaced = json.loads((first / "results.json").read_text())
+    assert {r["k"] for r in replaced["rows"]} == {1}
+    leftovers = [p.name for p in (root / "results").iterdir() if p.name.startswith(".")]
+    assert leftovers == []
+
+
+def test_table2_compositions(world):
+    root, _ = world
+    final = evaluate.run(
+        make_cfg(
+            root,
+            *CHEAP,
+            "experiment=table2",
+            "experiment.method=topk",
+            "experiment.compositions=[1x_mixed,3x_pgp,dropout_pgp,4x_mixed]",
+        )
+    )
+    rows = json.loads((final / "results.json").read_text())["rows"]
+    proposals = {r["ensemble"]: r["proposals"] for r in rows}
+    assert proposals == {"1x_mixed": 30, "3x_pgp": 30, "dropout_pgp": 30, "4x_mixed": 120}
+    assert len(rows) == 4 * 3
+
+
+def test_proposal_sweep_says_when_fewer_seeds_exist(world):
+    root, _ = world
+    final = evaluate.run(
+        make_cfg(
+            root, *CHEAP, "experiment=proposal_sweep", "k=[5]", "experiment.methods=[topk,kmeans]"
+        )
+    )
+    results = json.loads((final / "results.json").read_text())
+    assert results["members_per_family"] == 4
+    assert "only 4 members per family" in results["notes"][0]
+    sweep = [r for r in results["rows"] if "members_per_family" in r]
+    assert sorted({r["proposals"] for r in sweep}) == [30, 60, 90, 120]
+    base = next(r for r in results["rows"] if r["ensemble"].startswith("base"))
+    for row in sweep:
+        assert row["delta_minADE"] == pytest.approx(row["minADE"] - base["minADE"])
+    assert (final / "figures" / "fig2.png").stat().st_size > 5_000
+
+
+def test_bad_inputs_are_clear_errors(world, tmp_path):
+    root, made = world
+    with pytest.raises(EnsembleError, match="unknown sampler 'bogus'.*valid: .*topk"):
+        evaluate.run(make_cfg(root, *CHEAP, "name=bad", "samplers=[topk,bogus]"))
+    with pytest.raises(
+        MissingMemberError, match="python train.py model=lapred variant=dropout seed=7"
+    ):
+        evaluate.run(
+            make_cfg(
+                root,
+                *CHEAP,
+                "name=bad",
+                "ensemble.members=[{model: lapred, variant: dropout, seeds: [7]}]",
+            )
+        )
+    with pytest.raises(EnsembleError, match="larger than the 10 pooled"):
+        evaluate.run(
+            make_cfg(
+                root,
+                *CHEAP,
+                "name=bad",
+                "ensemble=1x_mixed",
+                "ensemble.members=[{model: pgp, seeds: [0]}]",
+                "k=[11]",
+            )
+        )
+    with pytest.raises(EnsembleError, match="is empty"):
+        evaluate.run(make_cfg(root, *CHEAP, "name=bad", "ensemble.members=[]"))
+    # A results path that cannot be a folder (as root, chmod cannot make one read-only).
+    blocked = tmp_path / "blocked"
+    blocked.mkdir()
+    (blocked / "results").write_text("not a folder")
+    with pytest.raises(EnsembleError, match="cannot write results"):
+        evaluate.run(make_cfg(blocked, *CHEAP))
+
+
+def test_nan_member_is_refused_with_member_and_token(tmp_path):
+    made = fabricate_world(tmp_path, agents=4, families=("pgp",), seeds=1, splits=("val",))
+    path = tmp_path / "members/pgp/deterministic/seed=0/proposals/val.npz"
+    with np.load(path) as archive:
+        entries = {name: archive[name] for name in archive.files}
+    entries["traj"][2, 0, 3, 5, 1] = np.nan
+    np.savez(path, **entries)
+    only_pgp = "ensemble.members=[{model: pgp, seeds: [0]}]"
+    with pytest.raises(ProposalFileError, match="checksum"):  # the checksum sees the edit first
+        evaluate.run(make_cfg(tmp_path, *CHEAP, only_pgp))
+    import ensemble.proposals as store
+
+    meta = str(entries["meta"])
+    entries["checksum"] = np.array(
+        store._digest(entries["tokens"], entries["traj"], entries["prob"], meta)
+    )
+    np.savez(path, **entries)
+    with pytest.raises(ProposalFileError, match="NaN") as info:
+        evaluate.run(make_cfg(tmp_path, *CHEAP, only_pgp))
+    assert "seed=0" in str(info.value) and made["val"].tokens[2] in str(info.value)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root ignores file permissions")
+def test_read_only_results_folder(world, tmp_path):
+    root = tmp_path / "ro"
+    (root / "results").mkdir(parents=True)
+    os.chmod(root / "results", 0o555)
+    try:
+        with pytest.raises(EnsembleError, match="cannot write results"):
+            evaluate.run(make_cfg(root, *CHEAP))
+    finally:
+        os.chmod(root / "results", 0o755)
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(REPO / "evaluate.py"), *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
+
+
+def _one_error_line(done: subprocess.CompletedProcess) -> str:
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, done.stderr
+    assert lines[0].startswith("error: ")
+    return lines[0]
+
+
+def test_cli_prints_one_line_and_exits_nonzero(tmp_path):
+    line = _one_error_line(_cli(f"paths.root={tmp_path}", "ensemble=3x_pgp"))
+    assert line.startswith("error: member ")
+    assert "python train.py model=pgp variant=deterministic seed=0" in line
+    line = _one_error_line(_cli(f"paths.root={tmp_path}", "ensemble=no_such_ensemble"))
+    assert "no_such_ensemble" in line and "4x_mixed" in line
+    line = _one_error_line(_cli(f"paths.root={tmp_path}", "k=[1,"))
+    assert "malformed override" in line
+
+
+def test_corrupted_targets_file_is_refused(tmp_path):
+    fabricate_world(tmp_path, agents=4, families=("pgp",), seeds=1, splits=("val",))
+    path = tmp_path / "cache" / "fakehash" / "val" / "targets.npz"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    cfg = make_cfg(tmp_path, *CHEAP, "ensemble.members=[{model: pgp, seeds: [0]}]")
+    with pytest.raises(EnsembleError, match="corrupted targets file"):
+        evaluate.run(cfg)
