@@ -14,6 +14,9 @@ position, heading along +y), metres and seconds. Sizes:
   on_ped_crossing).
 - Flattened node sets carry a ``*_batch`` vector mapping each row to its
   sample in [0, B).
+- Lane and vector yaws are headings relative to the target's heading (0 along
+  +y, positive to the left, in (-pi, pi]); flags are 0/1 floats; masked rows
+  and padded poses are 0. ``pose`` is float32 (targets files keep float64).
 """
 
 from __future__ import annotations
@@ -86,7 +89,59 @@ class SceneBatch:
         return SceneBatch(**moved)
 
     def tensors(self) -> dict[str, torch.Tensor]:
-        return {f.name: getattr(self, f.name) for f in fields(self) if torch.is_tensor(getattr(self, f.name))}
+        return {
+            f.name: getattr(self, f.name)
+            for f in fields(self)
+            if torch.is_tensor(getattr(self, f.name))
+        }
+
+    @classmethod
+    def from_hetero(cls, batch) -> SceneBatch:
+        """The typed view of a PyG ``Batch`` of samples made by ``data.scene.record_to_hetero``.
+
+        PyG has already offset each ``edge_index`` by the node counts of earlier samples,
+        so the edge indices here are global row ids of ``agents`` / ``lanes``.
+        """
+        agent, lane, vector = batch["agent"], batch["lane"], batch["vector"]
+
+        def edges(key: tuple[str, str, str]) -> torch.Tensor:
+            return (
+                batch[key].edge_index
+                if "edge_index" in batch[key]
+                else torch.zeros(2, 0, dtype=torch.long)
+            )
+
+        def as_list(value) -> list[str]:
+            return [value] if isinstance(value, str) else list(value)
+
+        return cls(
+            hist=batch.hist,
+            hist_mask=batch.hist_mask,
+            gt=batch.gt,
+            pose=batch.pose,
+            tokens=as_list(batch.token),
+            map_names=as_list(batch.map_name),
+            agents=agent.x,
+            agents_mask=agent.mask,
+            agents_type=agent.type,
+            agents_batch=agent.batch,
+            lanes=lane.x,
+            lanes_mask=lane.mask,
+            lanes_batch=lane.batch,
+            lane_is_start=lane.is_start,
+            lane_visit=lane.visit,
+            succ_edge_index=edges(("lane", "successor", "lane")),
+            prox_edge_index=edges(("lane", "proximal", "lane")),
+            agent_lane_edge_index=edges(("agent", "near", "lane")),
+            cand=batch.cand,
+            cand_mask=batch.cand_mask,
+            cand_label=batch.cand_label,
+            cand_agent=batch.cand_agent,
+            cand_agent_mask=batch.cand_agent_mask,
+            vec=vector.x,
+            vec_batch=vector.batch,
+            vec_label=vector.label,
+        )
 
 
 def random_batch(batch_size: int = 4, seed: int = 0) -> SceneBatch:

@@ -1,0 +1,6 @@
+name: cv             # used in member paths
+max_epochs: 1        # nothing is fitted; one pass lets Lightning validate and checkpoint
+module:
+  _target_: models.baselines.ConstantVelocity
+  num_modes: 1
+  speed_from: feature  # the devkit's velocity magnitude; "history" = last two valid steps

@@ -1,0 +1,26 @@
+# python train.py model=<lapred|pgp|laformer|cv> seed=<int> [variant=dropout] [trainer=gpu|ddp]
+defaults:
+  - data: synthetic
+  - model: lapred
+  - variant: deterministic
+  - trainer: cpu
+  - _self_
+
+seed: ???            # required: one seed = one ensemble member
+force: false         # retrain a member that is already complete
+predict_splits: [val, train_val]
+monitor: val/minADE_5
+extra_callbacks: []  # Lightning callbacks as {_target_: ...} dicts
+
+paths:
+  root: artifacts
+member_dir: ${paths.root}/members/${model.name}/${variant.name}/seed=${seed}
+
+hydra:
+  run:
+    dir: ${paths.root}/hydra/train/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: ${paths.root}/hydra/train-multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

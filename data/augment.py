@@ -1,0 +1,90 @@
+"""Random horizontal flips of training samples.
+
+A flip mirrors the agent frame across its y axis (x -> -x). Every x-like
+feature changes sign, every heading or yaw rate (measured from +y, positive
+to the left) changes sign, and left and right turns swap. Labels (nearest
+candidate, nearest vector, visit order) are unchanged: a mirror keeps
+distances. ``pose`` is left as it is: a flipped sample is a mirrored world,
+not a place on the map, which is why only training flips.
+
+Flips are applied per sample, before batching, where tensors are small and
+single-threaded work is cheap.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.utils.data import Dataset, Sampler
+
+# feature columns
+AGENT_X, AGENT_YAW_RATE = 0, 4
+LANE_X, LANE_YAW = 0, 2
+VEC_X, VEC_LEFT, VEC_RIGHT, VEC_YAW = 0, 2, 3, 5
+
+
+def _negate(x: torch.Tensor, cols: list[int]) -> torch.Tensor:
+    sign = torch.ones(x.shape[-1], dtype=x.dtype)
+    sign[cols] = -1.0
+    return x * sign
+
+
+def flip_sample(data):
+    """Mirror one HeteroData sample (from ``data.scene.record_to_hetero``) in place."""
+    agent_cols = [AGENT_X, AGENT_YAW_RATE]
+    data.hist = _negate(data.hist, agent_cols)
+    data.gt = _negate(data.gt, [0])
+    data.cand = _negate(data.cand, [0])
+    data.cand_agent = _negate(data.cand_agent, agent_cols)
+    data["agent"].x = _negate(data["agent"].x, agent_cols)
+    data["lane"].x = _negate(data["lane"].x, [LANE_X, LANE_YAW])
+    vec = _negate(data["vector"].x, [VEC_X, VEC_YAW])
+    perm = torch.arange(vec.shape[-1])
+    perm[VEC_LEFT], perm[VEC_RIGHT] = VEC_RIGHT, VEC_LEFT
+    data["vector"].x = vec[..., perm]
+    return data
+
+
+class RandomFlip(Dataset):
+    """A view of ``dataset`` indexed by ``(index, flip)`` pairs (from ``EpochSampler``):
+    the sample, mirrored when ``flip`` is True. A plain index is never flipped."""
+
+    def __init__(self, dataset: Dataset, prob: float):
+        self.dataset = dataset
+        self.prob = float(prob)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key):
+        index, flip = key if isinstance(key, tuple) else (key, False)
+        data = self.dataset[index]
+        return flip_sample(data) if flip else data
+
+
+class EpochSampler(Sampler):
+    """Shuffled ``(index, flip)`` pairs that depend only on (seed, epoch, prob).
+
+    Not drawn from the global RNG: a run resumed from a checkpoint sees the same
+    order and the same flips in each epoch as an uninterrupted one. Lightning calls
+    ``set_epoch`` at the start of every training epoch.
+    """
+
+    def __init__(self, size: int, prob: float, seed: int = 0, epoch_fn=None):
+        self.size, self.prob, self.seed = int(size), float(prob), int(seed)
+        self.epoch = 0
+        # Under DDP Lightning wraps this sampler and set_epoch no longer reaches it;
+        # epoch_fn (the trainer's current epoch) still does.
+        self.epoch_fn = epoch_fn
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __iter__(self):
+        epoch = self.epoch if self.epoch_fn is None else int(self.epoch_fn())
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+        order = torch.randperm(self.size, generator=g).tolist()
+        flips = (torch.rand(self.size, generator=g) < self.prob).tolist()
+        return iter(zip(order, flips))

@@ -1,0 +1,56 @@
+"""A cached split as a torch Dataset of HeteroData samples, and the collate to SceneBatch."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from torch.utils.data import Dataset
+from torch_geometric.data import Batch
+
+from data.batch import SceneBatch
+from data.cache import load_maps, load_verified_npz, unpack_record
+from data.errors import DataError
+from data.features import SampleSettings
+from data.scene import record_to_hetero
+
+
+class CachedSplit(Dataset):
+    """All shards of one split, checksum-verified and held in memory (compact arrays)."""
+
+    def __init__(self, split_dir: Path):
+        self.split_dir = Path(split_dir)
+        mpath = self.split_dir / "manifest.json"
+        if not mpath.is_file():
+            raise DataError(f"{mpath} is missing: run python -m data.preprocess to build the cache")
+        self.manifest = json.loads(mpath.read_text())
+        self.settings = SampleSettings(**self.manifest["settings"])
+        self.maps = load_maps(self.split_dir.parent)
+        self.shards: list[dict] = []
+        self.index: list[tuple[int, int]] = []
+        for entry in self.manifest["shards"]:
+            arrays = load_verified_npz(self.split_dir / entry["file"], entry["sha256"])
+            if arrays is None:
+                raise DataError(
+                    f"cache shard {self.split_dir / entry['file']} failed its checksum: "
+                    "rerun preprocessing (prepare_data rebuilds it)"
+                )
+            k = len(self.shards)
+            self.shards.append(arrays)
+            self.index += [(k, i) for i in range(entry["count"])]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def record(self, i: int) -> dict:
+        k, j = self.index[i]
+        return unpack_record(self.shards[k], j)
+
+    def __getitem__(self, i: int):
+        rec = self.record(i)
+        return record_to_hetero(rec, self.maps[rec["map_name"]], self.settings)
+
+
+def collate_scenes(samples) -> SceneBatch:
+    """PyG batching (edge indices offset per sample), then the typed view."""
+    return SceneBatch.from_hetero(Batch.from_data_list(samples))

@@ -1,0 +1,23 @@
+"""Project error types for the data pipeline.
+
+Every message is one line that names the path or field at fault and says what to
+do; CLIs print it and exit non-zero instead of showing a stack trace.
+"""
+
+from __future__ import annotations
+
+
+class DataError(Exception):
+    """Bad input: a dataroot, table, map, split or cache the pipeline cannot use."""
+
+
+class SampleError(DataError):
+    """One prediction sample that cannot be built (the run stops unless skip_errors)."""
+
+    def __init__(self, token: str, reason: str):
+        super().__init__(
+            f"sample {token}: {reason} (set data.skip_errors=true to skip such samples; "
+            "they are listed in the cache manifest)"
+        )
+        self.token = token
+        self.reason = reason

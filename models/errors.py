@@ -1,0 +1,11 @@
+"""Project error types for the member models (one-line messages that name the fix)."""
+
+from __future__ import annotations
+
+
+class ModelError(Exception):
+    """A member model cannot be built or cannot continue training."""
+
+
+class NonFiniteLossError(ModelError):
+    """A loss became NaN or infinite; the message names the global step and the samples."""

@@ -1,0 +1,226 @@
+"""Small building blocks shared by the member families.
+
+Dropout lives only in ``nn.Dropout`` modules (see ``maybe_dropout``) so that
+MC-dropout prediction can switch exactly those modules to train mode; PyTorch's
+fused attention/GAT dropout would follow their parent's mode instead.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+# Inputs are metres and m/s; dividing by this keeps encoder inputs near unit scale and
+# lets output heads predict in tens of metres.
+POSITION_SCALE = 10.0
+NEG_INF = -1e9  # finite, so a fully masked row gives a uniform softmax instead of NaN
+
+
+def maybe_dropout(p: float) -> nn.Module:
+    """``nn.Dropout(p)`` when p > 0; otherwise an identity, so p = 0 adds no module to toggle."""
+    return nn.Dropout(p) if p > 0 else nn.Identity()
+
+
+class MLP(nn.Sequential):
+    """Linear -> ReLU -> (dropout) -> Linear."""
+
+    def __init__(self, in_dim: int, hidden: int, out_dim: int, dropout: float = 0.0):
+        super().__init__(
+            nn.Linear(in_dim, hidden), nn.ReLU(), maybe_dropout(dropout), nn.Linear(hidden, out_dim)
+        )
+
+
+def scale_motion(x: torch.Tensor) -> torch.Tensor:
+    """Normalise agent-state features (x, y, speed, accel, yaw_rate): positions and speed /10."""
+    scale = x.new_tensor([POSITION_SCALE, POSITION_SCALE, POSITION_SCALE, 1.0, 1.0])
+    return x / scale
+
+
+def constant_velocity_prior(hist: torch.Tensor, steps: int, dt: float = 0.5) -> torch.Tensor:
+    """[B, steps, 2]: the current speed (feature 2, NaN as 0) along the heading (+y).
+
+    Families may regress offsets from this anchor (``cv_anchor``) so that an untrained
+    head already extrapolates the motion and training spends its steps on turns and
+    speed changes.
+    """
+    speed = torch.nan_to_num(hist[:, -1, 2], nan=0.0)
+    t = torch.arange(1, steps + 1, device=hist.device, dtype=hist.dtype) * dt
+    y = speed.unsqueeze(1) * t
+    return torch.stack([torch.zeros_like(y), y], dim=-1)
+
+
+def with_mask_channel(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Zero the invalid steps and append the validity flag as one more feature."""
+    m = mask.unsqueeze(-1).to(x.dtype)
+    return torch.cat([x * m, m], dim=-1)
+
+
+def last_valid(seq: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """seq [N, L, D] at each row's last valid step (the first step where a row has none)."""
+    steps = torch.arange(mask.shape[1], device=mask.device)
+    idx = torch.where(mask, steps, torch.zeros_like(steps)).amax(dim=1)
+    return seq[torch.arange(seq.shape[0], device=seq.device), idx]
+
+
+class ConvLSTMEncoder(nn.Module):
+    """1-D convolution over time followed by an LSTM (the LaPred encoders)."""
+
+    def __init__(self, in_dim: int, hidden: int, kernel: int = 3, stride: int = 1):
+        super().__init__()
+        self.conv = nn.Conv1d(in_dim, hidden, kernel, stride=stride, padding=kernel // 2)
+        self.lstm = nn.LSTM(hidden, hidden, batch_first=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [N, L, F] -> [N, hidden]
+        if x.shape[0] == 0:
+            return x.new_zeros(0, self.lstm.hidden_size)
+        h = torch.relu(self.conv(x.transpose(1, 2))).transpose(1, 2)
+        _, (last, _) = self.lstm(h)
+        return last[-1]
+
+
+class GRUEncoder(nn.Module):
+    """GRU over a masked sequence, read at each row's last valid step (the PGP encoders)."""
+
+    def __init__(self, in_dim: int, hidden: int):
+        super().__init__()
+        self.embed = nn.Linear(in_dim, hidden)
+        self.gru = nn.GRU(hidden, hidden, batch_first=True)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        if x.shape[0] == 0:
+            return x.new_zeros(0, self.gru.hidden_size)
+        out, _ = self.gru(torch.relu(self.embed(x)))
+        return last_valid(out, mask)
+
+
+class PolylineEncoder(nn.Module):
+    """VectorNet-style: a shared MLP per point, max-pooled over valid points, then a second
+    MLP on [point, pooled] pooled again (the LAformer encoders)."""
+
+    def __init__(self, in_dim: int, hidden: int):
+        super().__init__()
+        self.point = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU())
+        self.refine = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU())
+
+    @staticmethod
+    def _pool(h: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return h.masked_fill(~mask.unsqueeze(-1), NEG_INF).amax(dim=1) * mask.any(1, keepdim=True)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:  # -> [N, hidden]
+        h = self.point(x)
+        pooled = self._pool(h, mask)
+        h = self.refine(torch.cat([h, pooled.unsqueeze(1).expand_as(h)], dim=-1))
+        return self._pool(h, mask)
+
+
+class CrossAttention(nn.Module):
+    """Single-head scaled dot-product attention with a key mask and residual update.
+
+    queries [B, Q, D], keys [B, K, D], key_mask [B, K] bool. Rows with no valid key get
+    no update (their residual branch is zeroed).
+    """
+
+    def __init__(self, dim: int, dropout: float = 0.0):
+        super().__init__()
+        self.q, self.k, self.v = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.out = nn.Linear(dim, dim)
+        self.attn_drop = maybe_dropout(dropout)
+        self.norm = nn.LayerNorm(dim)
+        self.scale = dim**-0.5
+
+    def forward(self, queries, keys, key_mask):
+        scores = torch.einsum("bqd,bkd->bqk", self.q(queries), self.k(keys)) * self.scale
+        scores = scores.masked_fill(~key_mask.unsqueeze(1), NEG_INF)
+        weights = self.attn_drop(torch.softmax(scores, dim=-1))
+        update = self.out(torch.einsum("bqk,bkd->bqd", weights, self.v(keys)))
+        update = update * key_mask.any(dim=1).view(-1, 1, 1).to(update.dtype)
+        return self.norm(queries + update)
+
+
+class ModeHeads(nn.Module):
+    """K independent two-layer MLPs, evaluated together with batched matrix products."""
+
+    def __init__(
+        self, num_modes: int, in_dim: int, hidden: int, out_dim: int, dropout: float = 0.0
+    ):
+        super().__init__()
+        self.w1 = nn.Parameter(torch.randn(num_modes, in_dim, hidden) * in_dim**-0.5)
+        self.b1 = nn.Parameter(torch.zeros(num_modes, hidden))
+        self.w2 = nn.Parameter(torch.randn(num_modes, hidden, out_dim) * hidden**-0.5)
+        self.b2 = nn.Parameter(torch.zeros(num_modes, out_dim))
+        self.drop = maybe_dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [B, in] (shared by all heads) or [B, K, in] (one input per head) -> [B, K, out]."""
+        if x.dim() == 2:
+            x = x.unsqueeze(1).expand(-1, self.w1.shape[0], -1)
+        h = torch.relu(torch.einsum("bki,kih->bkh", x, self.w1) + self.b1)
+        return torch.einsum("bkh,kho->bko", self.drop(h), self.w2) + self.b2
+
+
+def dense_by_batch(
+    x: torch.Tensor, batch: torch.Tensor, size: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scatter flattened rows x [N, ...] (sorted or not by ``batch``) into a padded
+    [size, Nmax, ...] tensor and its validity mask [size, Nmax]."""
+    counts = torch.bincount(batch, minlength=size)
+    nmax = max(int(counts.max()) if counts.numel() else 0, 1)
+    order = torch.argsort(batch, stable=True)
+    sorted_batch = batch[order]
+    starts = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(batch.shape[0], device=batch.device) - starts[sorted_batch]
+    out = x.new_zeros((size, nmax, *x.shape[1:]))
+    mask = torch.zeros(size, nmax, dtype=torch.bool, device=x.device)
+    out[sorted_batch, slot] = x[order]
+    mask[sorted_batch, slot] = True
+    return out, mask
+
+
+def ade(traj: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Mean displacement of each mode: traj [B, N, T, 2], gt [B, T, 2] -> [B, N]."""
+    return (traj - gt.unsqueeze(1)).norm(dim=-1).mean(dim=-1)
+
+
+def pick_mode(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x [B, N, ...] at mode index [B] -> [B, ...]."""
+    return x[torch.arange(x.shape[0], device=x.device), index]
+
+
+def batched_kmeans(
+    points: torch.Tensor, k: int, iters: int = 10
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Lloyd's k-means on every sample at once.
+
+    points [B, S, D] -> (assign [B, S], size [B, k], centres [B, k, D]).
+
+    Farthest-point initialisation (deterministic given the points); a cluster that
+    empties keeps its previous centre. Runs without gradients: callers recompute the
+    centres from the assignment so that gradients flow through the member points.
+    """
+    with torch.no_grad():
+        B, S, _ = points.shape
+        k = min(k, S)
+        batch_idx = torch.arange(B, device=points.device)
+        centres = [points[:, 0]]
+        nearest = (points - centres[0].unsqueeze(1)).pow(2).sum(-1)
+        for _ in range(1, k):
+            far = nearest.argmax(dim=1)
+            centres.append(points[batch_idx, far])
+            nearest = torch.minimum(nearest, (points - centres[-1].unsqueeze(1)).pow(2).sum(-1))
+        c = torch.stack(centres, dim=1)  # [B, k, D]
+        for _ in range(iters):
+            assign = torch.cdist(points, c).argmin(dim=-1)
+            one_hot = torch.nn.functional.one_hot(assign, k).to(points.dtype)  # [B, S, k]
+            size = one_hot.sum(dim=1)
+            sums = torch.einsum("bsk,bsd->bkd", one_hot, points)
+            c = torch.where(size.unsqueeze(-1) > 0, sums / size.clamp(min=1).unsqueeze(-1), c)
+        assign = torch.cdist(points, c).argmin(dim=-1)
+        size = torch.nn.functional.one_hot(assign, k).sum(dim=1)
+    return assign, size, c
+
+
+def cluster_means(points: torch.Tensor, assign: torch.Tensor, k: int) -> torch.Tensor:
+    """Differentiable centres: points [B, S, D], assign [B, S] -> [B, k, D] (zeros if empty)."""
+    one_hot = torch.nn.functional.one_hot(assign, k).to(points.dtype)
+    size = one_hot.sum(dim=1).clamp(min=1).unsqueeze(-1)
+    return torch.einsum("bsk,bsd->bkd", one_hot, points) / size

@@ -1,0 +1,179 @@
+"""train.py: one command, one member; skip, resume, proposals, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from hydra import compose, initialize_config_dir
+
+from ensemble.proposals import load_proposals
+from tests.helpers import REPO, run_cli
+
+FAST = [
+    "data.synthetic.preset=tiny",
+    "data.num_workers=0",
+    "data.preprocess_workers=1",
+    "data.batch_size=16",
+    "data.progress=false",
+    "trainer.enable_progress_bar=false",
+    "trainer.log_every_n_steps=1",
+    "model.max_epochs=1",
+]
+
+
+def compose_train(root, *overrides: str):
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):
+        return compose("train", overrides=[f"paths.root={root}", *FAST, *overrides])
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return tmp_path_factory.mktemp("train-root")
+
+
+def _train(root, *overrides):
+    from train import train_member
+
+    return train_member(compose_train(root, *overrides))
+
+
+@pytest.mark.parametrize("family", ["lapred", "pgp", "laformer", "cv"])
+def test_member_is_written_with_proposals(root, family):
+    member = _train(root, f"model={family}", "seed=0")
+    assert member == root / "members" / family / "deterministic" / "seed=0"
+    info = yaml.safe_load((member / "member.yaml").read_text())
+    assert info["member"] == {"model": family, "variant": "deterministic", "seed": 0}
+    assert len(info["data_hash"]) >= 8 and info["checkpoint_sha256"]
+    for name in ("best.ckpt", "last.ckpt"):
+        assert (member / "checkpoints" / name).exists()
+    assert any((member / "tb").rglob("events.out.tfevents.*"))
+    for split in ("val", "train_val"):
+        proposals = load_proposals(member / "proposals" / f"{split}.npz")
+        A, P, N = proposals.prob.shape
+        assert P == 1 and N == (1 if family == "cv" else 10)
+        assert proposals.traj.shape == (A, P, N, 12, 2)
+        np.testing.assert_allclose(proposals.prob.sum(-1), 1.0, atol=1e-5)
+        assert proposals.meta["data_hash"] == info["data_hash"]
+        # Global coordinates: proposals start near each target's global position.
+        targets = np.load(
+            root / "cache" / info["data_hash"] / split / "targets.npz", allow_pickle=False
+        )
+        assert list(targets["tokens"]) == list(proposals.tokens)
+        first = proposals.traj[:, 0, :, 0]  # first future step of every mode
+        distance = np.linalg.norm(first - targets["pose"][:, None, :2], axis=-1)
+        assert np.median(distance) < 15.0
+
+
+def test_cv_member_matches_devkit_constant_velocity(root):
+    """The cv member through datamodule + train.py equals the devkit's ConstantVelocityHeading."""
+    from nuscenes import NuScenes
+    from nuscenes.prediction import PredictHelper
+    from nuscenes.prediction.models.physics import ConstantVelocityHeading
+
+    member = _train(root, "model=cv", "seed=0")
+    proposals = load_proposals(member / "proposals" / "val.npz")
+    info = yaml.safe_load((member / "member.yaml").read_text())
+    dataroot = info["config"]["data"]["dataroot"]
+    helper = PredictHelper(NuScenes("v1.0-trainval", dataroot=dataroot, verbose=False))
+    baseline = ConstantVelocityHeading(sec_from_now=6, helper=helper)
+    errors = []
+    for token, traj in zip(proposals.tokens[:20], proposals.traj[:20], strict=True):
+        expected = baseline(token).prediction[0]
+        errors.append(np.abs(traj[0, 0] - expected).max())
+    # Annotation noise enters the velocity estimate identically; only float32 rounding remains.
+    assert max(errors) < 0.05
+
+
+def test_complete_member_is_skipped(root, capsys):
+    member = _train(root, "model=lapred", "seed=0")
+    stamp = (member / "member.yaml").stat().st_mtime_ns
+    _train(root, "model=lapred", "seed=0")
+    assert "skipping" in capsys.readouterr().out
+    assert (member / "member.yaml").stat().st_mtime_ns == stamp
+
+
+def test_same_seed_same_member(tmp_path):
+    a = _train(tmp_path / "a", "model=lapred", "seed=5")
+    b = _train(tmp_path / "b", "model=lapred", "seed=5")
+    pa = load_proposals(a / "proposals" / "val.npz")
+    pb = load_proposals(b / "proposals" / "val.npz")
+    np.testing.assert_array_equal(pa.traj, pb.traj)
+    np.testing.assert_array_equal(pa.prob, pb.prob)
+
+
+def test_dropout_variant_writes_distinct_passes(root):
+    member = _train(root, "model=lapred", "variant=dropout", "seed=0")
+    assert member.parts[-2] == "dropout"
+    proposals = load_proposals(member / "proposals" / "val.npz")
+    assert proposals.prob.shape[1] == 3 and proposals.meta["passes"] == 3
+    assert not np.allclose(proposals.traj[:, 0], proposals.traj[:, 1])
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path):
+    """SIGKILL mid-epoch, rerun: resumes from last.ckpt and ends like an uninterrupted run."""
+    common = ["model=lapred", "seed=1", "model.max_epochs=3", *FAST[:-1]]
+    clean = run_cli("train.py", f"paths.root={tmp_path / 'clean'}", *common)
+    assert clean.returncode == 0, clean.stderr[-2000:]
+    kill = "extra_callbacks=[{_target_: tests.helpers.KillMidEpoch, epoch: 1, batch: 1}]"
+    killed = run_cli("train.py", f"paths.root={tmp_path / 'killed'}", *common, kill)
+    assert killed.returncode != 0
+    member = tmp_path / "killed" / "members" / "lapred" / "deterministic" / "seed=1"
+    assert (member / "checkpoints" / "last.ckpt").exists()
+    assert not (member / "member.yaml").exists()  # not mistaken for complete
+    resumed = run_cli("train.py", f"paths.root={tmp_path / 'killed'}", *common)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "resuming" in resumed.stdout
+    a = yaml.safe_load(
+        (tmp_path / "clean" / member.relative_to(tmp_path / "killed") / "member.yaml").read_text()
+    )
+    b = yaml.safe_load((member / "member.yaml").read_text())
+    assert a["last_val_metrics"] and a["last_val_metrics"] == pytest.approx(
+        b["last_val_metrics"], abs=1e-6
+    )
+
+
+def test_checkpoints_load_without_pickle(root):
+    member = root / "members" / "lapred" / "deterministic" / "seed=0"
+    _train(root, "model=lapred", "seed=0")
+    checkpoint = torch.load(
+        member / "checkpoints" / "best.ckpt", weights_only=True, map_location="cpu"
+    )
+    assert isinstance(checkpoint["hyper_parameters"], dict)
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["model=lapred"], "seed is required"),
+        (["model=transformer9000", "seed=0"], "lapred"),
+        (["model=lapred", "variant=bayesian", "seed=0"], "dropout"),
+        (["model=lapred", "seed=-1"], "non-negative"),
+    ],
+)
+def test_bad_arguments_get_one_clear_line(tmp_path, args, expected):
+    result = run_cli("train.py", f"paths.root={tmp_path}", *args)
+    assert result.returncode != 0
+    assert expected in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+@pytest.mark.slow
+def test_ddp_two_cpu_processes(tmp_path):
+    """trainer=ddp on CPU: two gloo processes train one member; rank 0 writes it."""
+    result = run_cli(
+        "train.py",
+        f"paths.root={tmp_path}",
+        "model=lapred",
+        "seed=0",
+        *FAST,
+        "trainer=ddp",
+        "trainer.accelerator=cpu",
+        "trainer.devices=2",
+        "trainer.deterministic=true",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    member = tmp_path / "members" / "lapred" / "deterministic" / "seed=0"
+    assert (member / "member.yaml").exists()
+    assert load_proposals(member / "proposals" / "val.npz").traj.shape[-1] == 2
