@@ -34,6 +34,13 @@ def run(cfg: DictConfig) -> Path:
         raise EnsembleError(
             f"unknown experiment {experiment!r}; valid: {', '.join(sorted(EXPERIMENTS))}"
         )
+    from data.devkit import SPLITS  # the devkit's prediction-challenge splits
+
+    for key in ("split", "tune_split"):
+        if str(cfg[key]) not in SPLITS:
+            raise EnsembleError(
+                f"{key}={cfg[key]} is not a prediction split: use one of {', '.join(SPLITS)}"
+            )
     from ensemble.samplers import sampler_config
 
     for name in cfg.samplers:
@@ -71,25 +78,11 @@ def main(cfg: DictConfig) -> None:
 
 def precheck_overrides(arguments: list[str]) -> str | None:
     """One-line messages for what Hydra would answer with a multi-line report: malformed
-    overrides and unknown ensemble/experiment names. None when the arguments look fine."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
+    overrides, unknown ensemble/experiment names, a paths.root that cannot be a folder.
+    None when the arguments look fine."""
+    from cli import precheck_arguments
 
-    overrides = [a for a in arguments if not a.startswith("-")]
-    try:
-        parsed = OverridesParser.create().parse_overrides(overrides)
-    except HydraException as exc:
-        first = str(exc).strip().splitlines()[0]
-        return f"malformed override ({first}); see `python evaluate.py --help`"
-    for override in parsed:
-        group = override.key_or_group
-        if group in ("ensemble", "experiment") and override.value_type is not None:
-            value = override.value()
-            if isinstance(value, str):
-                valid = sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
-                if value not in valid:
-                    return f"unknown {group} {value!r}; valid: {', '.join(valid)}"
-    return None
+    return precheck_arguments(arguments, CONFIG_DIR)
 
 
 if __name__ == "__main__":

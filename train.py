@@ -22,14 +22,13 @@ from pathlib import Path
 
 import hydra
 import lightning as L
-import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from cli import UsageError, one_line_errors
+from cli import UsageError, exit_on_bad_arguments, one_line_errors
 from data.frames import local_to_global
 
 MEMBER_FILE = "member.yaml"
@@ -260,5 +259,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    np.set_printoptions(precision=3, suppress=True)
+    exit_on_bad_arguments("train.py", Path(__file__).parent / "configs")
     main()

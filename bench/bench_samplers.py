@@ -149,6 +149,54 @@ def run_benchmark(
     }
 
 
+EVALUATE_SAMPLERS = [
+    ("uniform", {}),
+    ("categorical", {}),
+    ("topk", {}),
+    ("kmeans", {}),
+    ("nms_kmeans", {}),
+    ("mbrm", {}),
+    ("mbrm", {"ordered": True}),
+    ("mbrm", {"mode": "paper"}),
+    ("oracle", {}),
+]
+
+
+def evaluate_scale(
+    agents: int = 812, proposals: int = 120, ks=(1, 5, 10), seed: int = 0, log=print
+) -> list[dict]:
+    """CPU and wall seconds of one call of each sampler at evaluate.py's scale (the demo
+    world's val agents), per k."""
+    traj, weight = synthetic_proposals(
+        agents, proposals // MODES_PER_MEMBER, MODES_PER_MEMBER, seed=seed
+    )
+    rows = []
+    for name, options in EVALUATE_SAMPLERS:
+        sampler = get_sampler(name, seed=seed, **options)
+        sampler(traj[:8], weight[:8], max(ks))  # warm-up
+        row = {"sampler": name, "options": options}
+        for k in ks:
+            wall, cpu, _ = _time(lambda s=sampler, k=k: s(traj, weight, k), 1)
+            row[f"cpu_k{k}"], row[f"wall_k{k}"] = cpu, wall
+        rows.append(row)
+        log(f"{name} {options}: " + ", ".join(f"k={k} {row[f'cpu_k{k}']:.3f} s" for k in ks))
+    return rows
+
+
+def evaluate_markdown(rows: list[dict], agents: int, ks=(1, 5, 10)) -> str:
+    lines = [
+        f"Evaluate scale: {agents} agents x 120 proposals, one call per k, "
+        f"{torch.get_num_threads()} torch thread(s); CPU seconds (wall)",
+        "",
+        "| sampler | options | " + " | ".join(f"k={k}" for k in ks) + " |",
+        "|---|---|" + "---:|" * len(ks),
+    ]
+    for r in rows:
+        cells = " | ".join(f"{r[f'cpu_k{k}']:.3f} ({r[f'wall_k{k}']:.3f})" for k in ks)
+        lines.append(f"| {r['sampler']} | {r['options'] or ''} | {cells} |")
+    return "\n".join(lines)
+
+
 def markdown(result: dict) -> str:
     cfg, s = result["config"], result["summary"]
     lines = [
@@ -192,9 +240,22 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--quick", action="store_true", help="small sizes: 256 agents, 1 repeat, 8 loop agents"
     )
+    parser.add_argument(
+        "--evaluate-scale",
+        action="store_true",
+        help="instead: time each sampler once per k = 1, 5, 10 at 812 agents (evaluate.py)",
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    if args.evaluate_scale:
+        agents = 812 if args.agents == 9041 else args.agents
+        rows = evaluate_scale(agents, args.proposals, seed=args.seed, log=log)
+        print(evaluate_markdown(rows, agents))
+        if args.json:
+            _write_json(args.json, {"threads": torch.get_num_threads(), "rows": rows})
+        return 0
     if args.quick:
         args.agents, args.repeats, args.loop_agents = 256, 1, 8
     result = run_benchmark(
@@ -204,17 +265,20 @@ def main(argv=None) -> int:
         args.repeats,
         args.loop_agents,
         args.seed,
-        log=lambda m: print(m, file=sys.stderr, flush=True),
+        log=log,
     )
     print(markdown(result))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(
-            "w", dir=args.json.parent, delete=False, suffix=".tmp"
-        ) as f:
-            json.dump(result, f, indent=2)
-        os.replace(f.name, args.json)
+        _write_json(args.json, result)
     return 0
+
+
+def _write_json(path: Path, data: dict) -> None:
+    """Atomic: a temp file in the same folder, then a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
+        json.dump(data, f, indent=2)
+    os.replace(f.name, path)
 
 
 if __name__ == "__main__":

@@ -6,15 +6,11 @@ Bad input prints one line naming the file or field and the fix, and exits 1.
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig
-from omegaconf.errors import MissingMandatoryValue
-
-from data.errors import DataError
 
 CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "configs")
 
@@ -55,15 +51,14 @@ def _build(dm, split: str, context) -> dict:
 
 @hydra.main(config_path=CONFIG_DIR, config_name="preprocess", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    try:
+    from cli import one_line_errors
+
+    with one_line_errors("data.preprocess"):
         run(cfg)
-    except DataError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(1)
-    except MissingMandatoryValue as exc:
-        print(f"error: {exc.full_key} is not set: pass {exc.full_key}=<value>", file=sys.stderr)
-        sys.exit(1)
 
 
 if __name__ == "__main__":
+    from cli import exit_on_bad_arguments
+
+    exit_on_bad_arguments("data.preprocess", Path(__file__).resolve().parents[1] / "configs")
     main()

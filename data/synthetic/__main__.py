@@ -14,7 +14,9 @@ def _int(text: str) -> int:
     try:
         return int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not an integer: pass a whole number, e.g. 0"
+        ) from None
 
 
 class _Parser(argparse.ArgumentParser):

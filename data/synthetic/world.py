@@ -132,8 +132,10 @@ def generate_world(
             shutil.rmtree(tmp)
         tmp.mkdir()
     except OSError as e:
+        blocker = next((p for p in (out.parent, *out.parent.parents) if p.is_file()), None)
+        reason = f"{blocker} is a file, not a folder" if blocker else (e.strerror or str(e))
         raise WorldError(
-            f"cannot write to {out.parent}: {e.strerror or e}; choose a writable --out"
+            f"cannot write to {out.parent}: {reason}; choose a writable --out"
         ) from None
     try:
         manifest = _generate_into(tmp, spec, int(seed), n_futures)

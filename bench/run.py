@@ -1,0 +1,227 @@
+"""Every benchmark of BENCHMARKS.md, one command.
+
+    python bench/run.py [--root artifacts] [--repeats 3] [--quick] [--write BENCHMARKS.md]
+
+Each step runs in its own process, so its peak memory (max RSS, from wait4)
+is its own. Steps: world generation, preprocessing, training throughput per
+family, the sampler table at nuScenes val scale, and evaluate.py on 4x_mixed
+(needs the demo's members under --root; skipped with a note otherwise).
+Results go to <root>/bench/results.json; --write renders the markdown file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+CHILD = (
+    "import importlib, json, sys; sys.path.insert(0, {repo!r}); "
+    "m = importlib.import_module(sys.argv[1]); r = m.run_benchmark(**json.loads(sys.argv[2])); "
+    "open(sys.argv[3], 'w').write(json.dumps(r, default=str))"
+)
+
+
+def machine() -> str:
+    model = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import torch
+
+    return (
+        f"{model}, {len(os.sched_getaffinity(0))} cores, {platform.system()} {platform.release()}, "
+        f"Python {platform.python_version()}, torch {torch.__version__} ({torch.get_num_threads()} threads)"
+    )
+
+
+def run_child(args: list[str]) -> tuple[int, float, float]:
+    """Run a command; return (exit code, wall seconds, peak RSS in MiB)."""
+    start = time.perf_counter()
+    process = subprocess.Popen(args, cwd=REPO)
+    _, status, usage = os.wait4(process.pid, 0)
+    process.returncode = os.waitstatus_to_exitcode(status)
+    return process.returncode, time.perf_counter() - start, usage.ru_maxrss / 1024
+
+
+def run_module(module: str, **kwargs) -> dict:
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as handle:
+        out = Path(handle.name)
+    code, seconds, peak = run_child(
+        [sys.executable, "-c", CHILD.format(repo=str(REPO)), module, json.dumps(kwargs), str(out)]
+    )
+    if code != 0:
+        raise SystemExit(f"bench/run.py: {module} failed (exit {code})")
+    result = json.loads(out.read_text())
+    out.unlink()
+    result["_process"] = {"seconds": seconds, "peak_rss_mib": peak}
+    return result
+
+
+def bench_generation(repeats: int) -> dict:
+    scratch = Path(tempfile.mkdtemp(prefix="bench-world-"))
+    seconds, peaks = [], []
+    try:
+        for repeat in range(repeats):
+            out = scratch / f"demo-{repeat}"
+            code, wall, peak = run_child(
+                [sys.executable, "-m", "data.synthetic", "--out", str(out), "--preset", "demo", "--seed", "0"]
+            )
+            if code != 0:
+                raise SystemExit("bench/run.py: world generation failed")
+            seconds.append(wall)
+            peaks.append(peak)
+            shutil.rmtree(out)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return {"seconds_median": statistics.median(seconds), "seconds": seconds, "peak_rss_mib": max(peaks)}
+
+
+def collect(root: Path, repeats: int, quick: bool) -> dict:
+    results: dict = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    print("== world generation (demo preset)", flush=True)
+    results["generation"] = bench_generation(repeats)
+    print("== preprocessing (demo world, 2 workers)", flush=True)
+    runs = [run_module("bench.bench_preprocess", preset="demo", workers=2, root=str(root)) for _ in range(repeats)]
+    results["preprocess"] = {
+        "runs": runs,
+        "samples_per_second_median": statistics.median(r["samples_per_second"] for r in runs),
+        "epoch_seconds_median": statistics.median(r["epoch_seconds"] for r in runs),
+        "bytes_per_sample": runs[0]["bytes_per_sample"],
+        "peak_rss_mib": max(r["_process"]["peak_rss_mib"] for r in runs),
+    }
+    print("== training throughput", flush=True)
+    results["training"] = run_module(
+        "bench.bench_training", root=str(root), steps=5 if quick else 20, repeats=repeats
+    )
+    print("== samplers at nuScenes val scale", flush=True)
+    results["samplers"] = run_module(
+        "bench.bench_samplers",
+        agents=1000 if quick else 9041,
+        proposals=120,
+        k=10,
+        repeats=1 if quick else repeats,
+        loop_agents=20 if quick else 100,
+    )
+    members = root / "members" / "pgp" / "deterministic" / "seed=3" / "member.yaml"
+    if members.exists():
+        print("== evaluate.py ensemble=4x_mixed", flush=True)
+        results["evaluate"] = run_module("bench.bench_evaluate", root=str(root), repeats=1 if quick else repeats)
+    else:
+        results["evaluate"] = {"skipped": f"no trained 4x_mixed members under {root} (run make demo first)"}
+    return results
+
+
+def render(results: dict) -> str:
+    lines = [
+        "# Benchmarks",
+        "",
+        "Every number below comes from one command, `python bench/run.py --write BENCHMARKS.md`",
+        "(or `make bench`), run on the code of this commit. Medians over repeats; the",
+        "machines are shared, so ratios measured side by side in one run mean more than",
+        "absolute times.",
+        "",
+        f"- Machine: {results['machine']}",
+        f"- Date: {results['date']}",
+        "",
+        "## Synthetic world and preprocessing",
+        "",
+        "| step | result | peak RSS |",
+        "|---|---|---|",
+    ]
+    g, p = results["generation"], results["preprocess"]
+    first = p["runs"][0]
+    lines += [
+        f"| generate the demo world | {g['seconds_median']:.1f} s (median of {len(g['seconds'])}) | {g['peak_rss_mib']:.0f} MiB |",
+        f"| preprocess demo, 2 workers ({first['samples']} samples) | {p['samples_per_second_median']:.0f} samples/s (target >= 150) | {p['peak_rss_mib']:.0f} MiB main, {first['peak_rss_gb_worker'] * 1024:.0f} MiB per worker |",
+        f"| cache size | {p['bytes_per_sample'] / 1e3:.1f} KB/sample (target <= 20) | |",
+        f"| one demo train epoch from the cache | {p['epoch_seconds_median']:.1f} s (target < 10) | |",
+        "",
+        "## Training throughput (forward + backward + step, demo batches)",
+        "",
+        "| family | batch | parameters | samples/s (median) |",
+        "|---|---|---|---|",
+    ]
+    t = results["training"]
+    lines += [
+        f"| {r['family']} | {r['batch_size']} | {r['parameters']:,} | {r['samples_per_second_median']:.0f} |"
+        for r in t["rows"]
+    ]
+    lines += ["", f"Peak RSS of the step: {t['_process']['peak_rss_mib']:.0f} MiB.", ""]
+    s = results["samplers"]
+    cfg, summary = s["config"], s["summary"]
+    lines += [
+        "## Samplers at nuScenes val scale",
+        "",
+        f"{cfg['agents']} agents x {cfg['proposals']} proposals, k = {cfg['k']}, T = {cfg['T']}, "
+        f"{cfg['torch_threads']} torch thread(s), median of {cfg['repeats']} repeat(s). "
+        "Risk is the expected minADE_k under the pooled distribution q. The per-agent loop is "
+        f"timed on {cfg['loop_agents']} agents and scaled to all.",
+        "",
+        "| method | CPU s | wall s | mean risk |",
+        "|---|---:|---:|---:|",
+    ]
+    lines += [
+        f"| {r['method']} | {r['cpu_seconds']:.2f} | {r['wall_seconds']:.2f} | {r['mean_risk']:.4f} |"
+        for r in s["rows"]
+    ]
+    lines += [
+        "",
+        f"- per-agent loop / batched paper mode: {summary['loop_over_batched_paper']:.1f}x CPU "
+        f"({summary['loop_over_batched_paper_wall']:.1f}x wall); target >= 50x",
+        f"- batched paper mode / default mode: {summary['paper_over_default']:.1f}x CPU "
+        f"({summary['paper_over_default_wall']:.1f}x wall); target >= 10x",
+        f"- default risk - paper risk: {summary['default_risk_minus_paper_risk']:+.4f} "
+        f"(default <= paper on {100 * summary['fraction_agents_default_le_paper']:.1f}% of agents)",
+        f"- peak RSS of the step: {s['_process']['peak_rss_mib']:.0f} MiB",
+        "",
+        "## evaluate.py, Table I on 4x_mixed (demo world, 812 val agents)",
+        "",
+    ]
+    e = results["evaluate"]
+    if "skipped" in e:
+        lines.append(f"Skipped: {e['skipped']}.")
+    else:
+        lines.append(
+            f"{e['seconds_median']:.1f} s wall (median of {e['repeats']}: "
+            f"{', '.join(f'{x:.1f}' for x in e['seconds'])}), peak RSS {e['peak_rss_mib']:.0f} MiB."
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", default="artifacts", type=Path)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--quick", action="store_true", help="small sizes, one repeat (a smoke run)")
+    parser.add_argument("--write", type=Path, help="render the results into this markdown file")
+    args = parser.parse_args()
+    results = collect(args.root, args.repeats, args.quick)
+    out = args.root / "bench" / "results.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(results, indent=2, default=str))
+    tmp.replace(out)
+    text = render(results)
+    print(text)
+    if args.write:
+        tmp = args.write.with_suffix(".md.tmp")
+        tmp.write_text(text)
+        tmp.replace(args.write)
+
+
+if __name__ == "__main__":
+    main()

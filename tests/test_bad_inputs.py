@@ -1,0 +1,584 @@
+"""Surviving bad days: a table of bad inputs across the CLIs (docs/bad_inputs.md).
+
+Each case runs the real command in a subprocess and checks that it exits non-zero with ONE
+line on stderr that names the file or field and the fix, prints no stack trace, and leaves
+every file that was on disk before byte-for-byte (and mtime) unchanged. Worlds are tiny
+copies of the session's ``tiny_world``; members are fabricated (ensemble/fabricate.py), so
+nothing is trained.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ensemble.fabricate import fabricate_world
+from tests.helpers import REPO, run_cli
+
+CONFIGS = REPO / "configs"
+GENERATOR = ("-m", "data.synthetic")
+PREPROCESS = ("-m", "data.preprocess", "data.progress=false", "data.preprocess_workers=1")
+TRAIN = ("train.py", "data.progress=false", "data.preprocess_workers=1", "data.num_workers=0")
+# evaluate.py on fabricated members, with only the cheapest parts of Table I switched on.
+EVALUATE = (
+    "evaluate.py",
+    "ensemble=1x_mixed",
+    "offroad=false",
+    "samplers=[topk]",
+    "oracle=false",
+    "nms_threshold=2.0",
+    "member_weights.fit=false",
+    "figure1.enabled=false",
+)
+MEMBER = "members/pgp/deterministic/seed=0/proposals/val.npz"
+
+
+# -- what must survive ------------------------------------------------------------------
+def snapshot(*roots: Path) -> dict[str, tuple[str, int]]:
+    """sha256 and mtime of every file under ``roots`` (a file root is itself)."""
+    state = {}
+    for root in roots:
+        files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
+        for path in files:
+            state[str(path)] = (
+                hashlib.sha256(path.read_bytes()).hexdigest(),
+                path.stat().st_mtime_ns,
+            )
+    return state
+
+
+def unchanged(before: dict[str, tuple[str, int]]) -> list[str]:
+    """Files of ``before`` that are gone or differ now (new files are allowed: logs)."""
+    lost = []
+    for name, (digest, mtime) in before.items():
+        path = Path(name)
+        if not path.is_file():
+            lost.append(f"{name} (deleted)")
+        elif (hashlib.sha256(path.read_bytes()).hexdigest(), path.stat().st_mtime_ns) != (
+            digest,
+            mtime,
+        ):
+            lost.append(f"{name} (modified)")
+    return lost
+
+
+def the_error_line(done) -> str:
+    """The single stderr line of a failed command (asserting there is exactly one)."""
+    assert done.returncode != 0, f"exit 0\nstdout: {done.stdout[-2000:]}\nstderr: {done.stderr}"
+    assert "Traceback" not in done.stderr + done.stdout, done.stderr
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, "expected one line on stderr, got:\n" + done.stderr
+    return lines[0]
+
+
+# -- inputs -----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def members(tmp_path_factory) -> Path:
+    """Fabricated members (1 seed per family + a dropout one) and their targets."""
+    root = tmp_path_factory.mktemp("members")
+    fabricate_world(root, agents=6, seeds=1, dropout_passes=2)
+    return root
+
+
+@dataclass
+class Setup:
+    """What a case runs, and the files that must come through it unchanged."""
+
+    args: list[str]
+    keep: list[Path]
+
+
+@dataclass
+class Env:
+    tmp: Path
+    world: Path  # the session's tiny dataroot: read only
+    members: Path  # fabricated members: read only
+
+    def world_copy(self) -> Path:
+        out = self.tmp / "world"
+        shutil.copytree(self.world, out)
+        return out
+
+    def members_copy(self) -> Path:
+        out = self.tmp / "root"  # members and targets only: earlier cases may add logs
+        shutil.copytree(
+            self.members, out, ignore=lambda d, names: {"results", "hydra"} & set(names)
+        )
+        return out
+
+
+def _rewrite_proposals(path: Path, edit: Callable[[dict], None]) -> None:
+    """Edit a proposal file's arrays and re-sign it, so only validation can catch the edit."""
+    import ensemble.proposals as store
+
+    with np.load(path) as archive:
+        entries = {name: archive[name] for name in archive.files}
+    edit(entries)
+    entries["checksum"] = np.array(
+        store._digest(entries["tokens"], entries["traj"], entries["prob"], str(entries["meta"]))
+    )
+    np.savez(path, **entries)
+
+
+# Generator ------------------------------------------------------------------------------
+def gen_existing_output(env: Env) -> Setup:
+    world = env.world_copy()
+    return Setup([*GENERATOR, "--out", str(world), "--preset", "tiny"], [world])
+
+
+def gen_unknown_preset(env: Env) -> Setup:
+    return Setup([*GENERATOR, "--out", str(env.tmp / "new"), "--preset", "huge"], [])
+
+
+def gen_negative_seed(env: Env) -> Setup:
+    return Setup([*GENERATOR, "--out", str(env.tmp / "new"), "--seed", "-1"], [])
+
+
+def gen_text_seed(env: Env) -> Setup:
+    return Setup([*GENERATOR, "--out", str(env.tmp / "new"), "--seed", "abc"], [])
+
+
+def gen_out_under_a_file(env: Env) -> Setup:
+    blocker = env.tmp / "a-file"
+    blocker.write_text("keep me\n")
+    return Setup([*GENERATOR, "--out", str(blocker / "world")], [blocker])
+
+
+# Preprocess -----------------------------------------------------------------------------
+def pre_missing_dataroot(env: Env) -> Setup:
+    args = [*PREPROCESS, "data=nuscenes", f"data.dataroot={env.tmp / 'no-such'}"]
+    return Setup([*args, f"paths.root={env.tmp / 'out'}"], [])
+
+
+def pre_not_nuscenes(env: Env) -> Setup:
+    junk = env.tmp / "junk"
+    junk.mkdir()
+    (junk / "notes.txt").write_text("not a dataset\n")
+    (junk / "photo.jpg").write_bytes(bytes(range(256)))
+    args = [*PREPROCESS, "data=nuscenes", f"data.dataroot={junk}", f"paths.root={env.tmp}"]
+    return Setup(args, [junk])
+
+
+def pre_missing_version(env: Env) -> Setup:
+    args = [*PREPROCESS, "data=nuscenes", f"data.dataroot={env.world}", "data.version=v1.0-mini"]
+    return Setup([*args, f"paths.root={env.tmp}"], [env.world])
+
+
+def pre_missing_table(env: Env) -> Setup:
+    world = env.world_copy()
+    (world / "v1.0-trainval" / "sample_annotation.json").unlink()
+    args = [*PREPROCESS, "data=nuscenes", f"data.dataroot={world}", f"paths.root={env.tmp}"]
+    return Setup(args, [world])
+
+
+def pre_missing_prediction_scenes(env: Env) -> Setup:
+    world = env.world_copy()
+    (world / "maps" / "prediction" / "prediction_scenes.json").unlink()
+    args = [*PREPROCESS, "data=nuscenes", f"data.dataroot={world}", f"paths.root={env.tmp}"]
+    return Setup(args, [world])
+
+
+def pre_empty_split(env: Env) -> Setup:
+    world = env.world_copy()
+    scenes = world / "maps" / "prediction" / "prediction_scenes.json"
+    scenes.write_text(json.dumps({name: [] for name in json.loads(scenes.read_text())}))
+    args = [*PREPROCESS, "data=nuscenes", f"data.dataroot={world}", "splits=[val]"]
+    return Setup([*args, f"paths.root={env.tmp}"], [world])
+
+
+def pre_unknown_split(env: Env) -> Setup:
+    args = [*PREPROCESS, "data=nuscenes", f"data.dataroot={env.world}", "splits=[test]"]
+    return Setup([*args, f"paths.root={env.tmp}"], [env.world])
+
+
+def pre_unknown_data_config(env: Env) -> Setup:
+    return Setup([*PREPROCESS, "data=nosuch", f"paths.root={env.tmp}"], [])
+
+
+def pre_bad_value_type(env: Env) -> Setup:
+    args = [*PREPROCESS, "data=nuscenes", f"data.dataroot={env.world}", "data.shard_size=abc"]
+    return Setup([*args, f"paths.root={env.tmp}"], [env.world])
+
+
+# Train ----------------------------------------------------------------------------------
+def train_missing_seed(env: Env) -> Setup:
+    return Setup([*TRAIN, "model=pgp", f"paths.root={env.tmp}"], [])
+
+
+def train_text_seed(env: Env) -> Setup:
+    return Setup([*TRAIN, "model=pgp", "seed=abc", f"paths.root={env.tmp}"], [])
+
+
+def train_unknown_model(env: Env) -> Setup:
+    return Setup([*TRAIN, "model=transformer9000", "seed=0", f"paths.root={env.tmp}"], [])
+
+
+def train_unknown_variant(env: Env) -> Setup:
+    return Setup([*TRAIN, "variant=bayesian", "seed=0", f"paths.root={env.tmp}"], [])
+
+
+def train_empty_group(env: Env) -> Setup:
+    return Setup([*TRAIN, "model=", "seed=0", f"paths.root={env.tmp}"], [])
+
+
+def train_bad_epochs(env: Env) -> Setup:
+    args = [*TRAIN, f"data.dataroot={env.world}", "model=cv", "seed=0", "model.max_epochs=-3"]
+    return Setup([*args, f"paths.root={env.tmp}"], [env.world])
+
+
+def train_bad_value_type(env: Env) -> Setup:
+    args = [*TRAIN, f"data.dataroot={env.world}", "model=cv", "seed=0", "data.shard_size=abc"]
+    return Setup([*args, f"paths.root={env.tmp}"], [env.world])
+
+
+def train_member_dir_blocked(env: Env) -> Setup:
+    blocker = env.tmp / "a-file"
+    blocker.write_text("keep me\n")
+    args = [*TRAIN, "model=cv", "seed=0", f"paths.root={env.tmp}", f"member_dir={blocker}/m"]
+    return Setup(args, [blocker])
+
+
+def train_root_blocked(env: Env) -> Setup:
+    blocker = env.tmp / "a-file"
+    blocker.write_text("keep me\n")
+    return Setup([*TRAIN, "model=cv", "seed=0", f"paths.root={blocker}/root"], [blocker])
+
+
+# Evaluate -------------------------------------------------------------------------------
+def eval_on(env: Env, root: Path, *extra: str) -> list[str]:
+    return [*EVALUATE, f"paths.root={root}", *extra]
+
+
+def eval_unknown_ensemble(env: Env) -> Setup:
+    return Setup(eval_on(env, env.members, "ensemble=9x_magic"), [env.members])
+
+
+def eval_unknown_experiment(env: Env) -> Setup:
+    return Setup(eval_on(env, env.members, "experiment=table9"), [env.members])
+
+
+def eval_unknown_sampler(env: Env) -> Setup:
+    return Setup(eval_on(env, env.members, "samplers=[topk,bogus]"), [env.members])
+
+
+def eval_malformed_override(env: Env) -> Setup:
+    return Setup(eval_on(env, env.members, "k=[1,"), [env.members])
+
+
+def eval_missing_member(env: Env) -> Setup:
+    return Setup(eval_on(env, env.members, "ensemble=3x_pgp"), [env.members])
+
+
+def eval_k_too_large(env: Env) -> Setup:
+    return Setup(eval_on(env, env.members, "k=[31]"), [env.members])
+
+
+def eval_nan_proposals(env: Env) -> Setup:
+    root = env.members_copy()
+
+    def poison(entries: dict) -> None:
+        entries["traj"][2, 0, 3, 5, 1] = np.nan
+
+    _rewrite_proposals(root / MEMBER, poison)
+    return Setup(eval_on(env, root), [root])
+
+
+def eval_flipped_bytes(env: Env) -> Setup:
+    root = env.members_copy()
+    path = root / MEMBER
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x40
+    path.write_bytes(bytes(data))
+    return Setup(eval_on(env, root), [root])
+
+
+def eval_edited_unsigned(env: Env) -> Setup:
+    """A valid archive whose numbers changed after it was signed: only the checksum sees it."""
+    root = env.members_copy()
+    path = root / MEMBER
+    with np.load(path) as archive:
+        entries = {name: archive[name] for name in archive.files}
+    entries["traj"][0, 0, 0, 0, 0] += 1.0
+    np.savez(path, **entries)
+    return Setup(eval_on(env, root), [root])
+
+
+def eval_truncated(env: Env) -> Setup:
+    root = env.members_copy()
+    path = root / MEMBER
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
+    return Setup(eval_on(env, root), [root])
+
+
+def eval_results_exist(env: Env) -> Setup:
+    root = env.members_copy()
+    old = root / "results" / "table1-1x_mixed"
+    old.mkdir(parents=True)
+    (old / "results.json").write_text('{"rows": "the old results"}\n')
+    (old / "table.md").write_text("| old |\n")
+    return Setup(eval_on(env, root), [root])
+
+
+def eval_results_blocked(env: Env) -> Setup:
+    root = env.members_copy()
+    (root / "results").write_text("a file where the results folder goes\n")
+    return Setup(eval_on(env, root), [root])
+
+
+def eval_root_blocked(env: Env) -> Setup:
+    blocker = env.tmp / "a-file"
+    blocker.write_text("keep me\n")
+    return Setup(eval_on(env, blocker / "root"), [blocker])
+
+
+def eval_unknown_split(env: Env) -> Setup:
+    return Setup(eval_on(env, env.members, "split=test"), [env.members])
+
+
+# (case, phrases the one error line must contain). ``slow``: the costly, redundant ones.
+CASES = [
+    pytest.param(gen_existing_output, ["exists and is not empty", "--force"], id="gen-exists"),
+    pytest.param(
+        gen_unknown_preset, ["unknown preset 'huge'", "tiny, demo, full"], id="gen-preset"
+    ),
+    pytest.param(gen_negative_seed, ["bad seed -1", "[0, 2**32)"], id="gen-seed-negative"),
+    pytest.param(
+        gen_text_seed, ["--seed", "'abc' is not an integer", "e.g. 0"], id="gen-seed-text"
+    ),
+    pytest.param(
+        gen_out_under_a_file, ["a-file is a file", "choose a writable --out"], id="gen-out-blocked"
+    ),
+    pytest.param(
+        pre_missing_dataroot,
+        ["no-such does not exist", "set data.dataroot"],
+        id="pre-no-dataroot",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(
+        pre_not_nuscenes, ["junk/v1.0-trainval is missing", "data.version"], id="pre-not-nuscenes"
+    ),
+    pytest.param(
+        pre_missing_version,
+        ["v1.0-mini is missing", "set data.version"],
+        id="pre-no-version",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(
+        pre_missing_table,
+        ["sample_annotation.json is missing", "re-extract"],
+        id="pre-no-table",
+    ),
+    pytest.param(
+        pre_missing_prediction_scenes,
+        ["prediction_scenes.json is missing", "map expansion"],
+        id="pre-no-prediction-scenes",
+    ),
+    pytest.param(
+        pre_empty_split, ["split 'val' has no targets", "regenerate"], id="pre-empty-split"
+    ),
+    pytest.param(
+        pre_unknown_split,
+        ["split 'test' is unknown", "train, train_val, val"],
+        id="pre-unknown-split",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(
+        pre_unknown_data_config,
+        ["unknown data 'nosuch'", "nuscenes, synthetic"],
+        id="pre-unknown-data",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(
+        pre_bad_value_type,
+        ["NuScenesDataModule", "'abc'", "check the data.* overrides"],
+        id="pre-bad-value",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(train_missing_seed, ["seed is required", "seed=3"], id="train-no-seed"),
+    pytest.param(
+        train_text_seed, ["seed must be a non-negative integer", "'abc'"], id="train-seed-text"
+    ),
+    pytest.param(
+        train_unknown_model,
+        ["unknown model 'transformer9000'", "lapred", "pgp"],
+        id="train-unknown-model",
+    ),
+    pytest.param(
+        train_unknown_variant,
+        ["unknown variant 'bayesian'", "dropout"],
+        id="train-unknown-variant",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(
+        train_empty_group,
+        ["unknown model ''", "lapred"],
+        id="train-empty-model",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(
+        train_bad_epochs,
+        ["max_epochs", "-3", "model.*"],
+        id="train-bad-epochs",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(
+        train_bad_value_type,
+        ["NuScenesDataModule", "ValueError", "'abc'", "check the data.* overrides"],
+        id="train-bad-value",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(
+        train_member_dir_blocked,
+        ["a-file/m", "Not a directory", "choose another folder"],
+        id="train-member-dir-blocked",
+    ),
+    pytest.param(
+        train_root_blocked,
+        ["a-file is a file", "paths.root"],
+        id="train-root-blocked",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(
+        eval_unknown_ensemble, ["unknown ensemble '9x_magic'", "4x_mixed"], id="eval-ensemble"
+    ),
+    pytest.param(
+        eval_unknown_experiment, ["unknown experiment 'table9'", "table1"], id="eval-experiment"
+    ),
+    pytest.param(eval_unknown_sampler, ["unknown sampler 'bogus'", "mbrm"], id="eval-sampler"),
+    pytest.param(eval_malformed_override, ["malformed override", "k=[1,5]"], id="eval-malformed"),
+    pytest.param(
+        eval_missing_member,
+        [
+            "pgp/deterministic/seed=1 is missing",
+            "python train.py model=pgp variant=deterministic seed=1",
+        ],
+        id="eval-missing-member",
+    ),
+    pytest.param(
+        eval_k_too_large, ["k = 31", "30 pooled proposals", "lower k"], id="eval-k-too-large"
+    ),
+    pytest.param(eval_nan_proposals, ["seed=0", "NaN", "valinst00002_valsamp00002"], id="eval-nan"),
+    pytest.param(
+        eval_flipped_bytes, [MEMBER, "corrupted", "delete it and re-run"], id="eval-flipped-bytes"
+    ),
+    pytest.param(
+        eval_edited_unsigned, [MEMBER, "checksum mismatch", "delete it"], id="eval-edited-unsigned"
+    ),
+    pytest.param(
+        eval_truncated,
+        [MEMBER, "truncated", "delete it"],
+        id="eval-truncated",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(eval_results_exist, ["already exist", "force=true"], id="eval-results-exist"),
+    pytest.param(
+        eval_results_blocked, ["cannot write results", "paths.root"], id="eval-results-blocked"
+    ),
+    pytest.param(eval_root_blocked, ["a-file is a file", "paths.root"], id="eval-root-blocked"),
+    pytest.param(
+        eval_unknown_split,
+        ["split=test is not a prediction split", "train, train_val, val"],
+        id="eval-unknown-split",
+    ),
+]
+
+
+@pytest.fixture(scope="module")
+def outcomes(request, tmp_path_factory, tiny_world, members) -> dict:
+    """Run every selected case up front, two at a time: each is mostly interpreter start-up
+    (Hydra + torch imports), so pairs halve the wall time on the 2 cores here."""
+    selected = {
+        item.callspec.id
+        for item in request.session.items
+        if item.originalname == "test_bad_input_is_one_line_and_loses_nothing"
+    }
+    prepared = {}
+    for param in CASES:  # set up one by one (copies, edits), then run concurrently
+        if param.id in selected:
+            case = param.values[0]
+            setup = case(Env(tmp_path_factory.mktemp(param.id), tiny_world, members))
+            prepared[param.id] = (setup, snapshot(*setup.keep))
+
+    def run(item):
+        name, (setup, before) = item
+        done = run_cli(*setup.args, timeout=300)
+        return name, (done, unchanged(before))
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(pool.map(run, prepared.items()))
+
+
+@pytest.mark.parametrize(("case", "phrases"), CASES)
+def test_bad_input_is_one_line_and_loses_nothing(case, phrases, request, outcomes):
+    done, lost = outcomes[request.node.callspec.id]
+    line = the_error_line(done)
+    for phrase in phrases:
+        assert phrase in line, line
+    assert lost == []
+
+
+def test_corrupted_cache_shard_is_rebuilt_with_a_message(tmp_path, tiny_world, caplog):
+    """Not an error: a shard failing its checksum is rebuilt (and says so), the rest kept."""
+    from data.cache import verify_split
+    from data.datamodule import NuScenesDataModule
+
+    datamodule = NuScenesDataModule(
+        dataroot=str(tiny_world),
+        cache_root=str(tmp_path / "cache"),
+        preprocess_workers=1,
+        shard_size=8,
+        progress=False,
+    )
+    datamodule.build_cache("val")
+    split_dir = datamodule.split_dir("val")
+    shard = split_dir / "shard-00001.npz"
+    good = shard.read_bytes()
+    others = snapshot(*(p for p in split_dir.glob("shard-*.npz") if p != shard))
+    shard.write_bytes(good[: len(good) // 2])  # truncated
+
+    with caplog.at_level(logging.WARNING):
+        datamodule.build_cache("val")
+    assert f"cache shard {shard} failed its checksum" in caplog.text
+    assert "rebuilding it" in caplog.text
+    manifest, bad, targets_ok = verify_split(split_dir)
+    assert manifest is not None and bad == [] and targets_ok
+    assert shard.read_bytes() == good  # rebuilt to the same bytes: the build is deterministic
+    assert unchanged(others) == []  # the healthy shards were not rewritten
+
+
+@pytest.mark.parametrize(
+    ("arguments", "phrase"),
+    [
+        (["model=transformer9000", "seed=0"], "unknown model 'transformer9000'"),
+        (["variant=bayesian"], "unknown variant 'bayesian'"),
+        (["model=", "seed=0"], "unknown model ''"),
+        (["-m", "model=pgp,nosuch", "seed=0"], "unknown model 'nosuch'"),
+        (["data=nosuch"], "unknown data 'nosuch'"),
+        (["seed=0", "k=[1,"], "malformed override"),
+        ([f"paths.root={__file__}/root"], f"{__file__} is a file"),
+    ],
+)
+def test_precheck_explains_what_hydra_would_print_in_many_lines(arguments, phrase):
+    """The check train.py / preprocess.py should run first (cli.exit_on_bad_arguments)."""
+    from cli import precheck_arguments
+
+    problem = precheck_arguments(arguments, CONFIGS)
+    assert problem is not None and phrase in problem
+    assert "\n" not in problem
+
+
+def test_precheck_passes_good_arguments():
+    from cli import precheck_arguments
+
+    good = ["-m", "model=lapred,pgp", "seed=0,1", "variant=dropout", "trainer=cpu", "+x=1"]
+    assert precheck_arguments(good, CONFIGS) is None
+    assert precheck_arguments(["hydra/launcher=submitit_slurm", "~data"], CONFIGS) is None
