@@ -29,6 +29,10 @@ def run(cfg: DictConfig) -> Path:
     from ensemble.experiments import EXPERIMENTS, Workbench
     from ensemble.results import ResultFolder
 
+    if cfg.get("threads"):
+        import torch
+
+        torch.set_num_threads(int(cfg.threads))
     experiment = str(cfg.experiment.name)
     if experiment not in EXPERIMENTS:
         raise EnsembleError(

@@ -12,7 +12,6 @@ skipped unless ``force=true``; an interrupted one resumes from ``last.ckpt``.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import subprocess
@@ -29,6 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from cli import UsageError, exit_on_bad_arguments, one_line_errors
+from data.cache import sha256_file
 from data.frames import local_to_global
 
 MEMBER_FILE = "member.yaml"
@@ -66,14 +66,6 @@ class Throughput(Callback):
     @property
     def samples_per_second(self) -> float | None:
         return self.samples / self.seconds if self.seconds > 0 else None
-
-
-def sha256_of(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def git_commit() -> str:
@@ -176,6 +168,8 @@ def train_member(cfg: DictConfig) -> Path:
         shutil.rmtree(member_dir)
     member_dir.mkdir(parents=True, exist_ok=True)
 
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg.threads))
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     datamodule = hydra.utils.instantiate(cfg.data)
     datamodule.prepare_data()
@@ -208,7 +202,7 @@ def train_member(cfg: DictConfig) -> Path:
     device = torch.device(
         "cuda" if cfg.trainer.accelerator == "gpu" and torch.cuda.is_available() else "cpu"
     )
-    checkpoint_sha = sha256_of(best)
+    checkpoint_sha = sha256_file(best)
     for split in splits:
         tokens, traj, prob = predict_split(
             model, datamodule, split, cfg.variant.passes, cfg.seed, device

@@ -78,7 +78,17 @@ def bench_generation(repeats: int) -> dict:
         for repeat in range(repeats):
             out = scratch / f"demo-{repeat}"
             code, wall, peak = run_child(
-                [sys.executable, "-m", "data.synthetic", "--out", str(out), "--preset", "demo", "--seed", "0"]
+                [
+                    sys.executable,
+                    "-m",
+                    "data.synthetic",
+                    "--out",
+                    str(out),
+                    "--preset",
+                    "demo",
+                    "--seed",
+                    "0",
+                ]
             )
             if code != 0:
                 raise SystemExit("bench/run.py: world generation failed")
@@ -87,15 +97,25 @@ def bench_generation(repeats: int) -> dict:
             shutil.rmtree(out)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    return {"seconds_median": statistics.median(seconds), "seconds": seconds, "peak_rss_mib": max(peaks)}
+    return {
+        "seconds_median": statistics.median(seconds),
+        "seconds": seconds,
+        "peak_rss_mib": max(peaks),
+    }
 
 
-def collect(root: Path, repeats: int, quick: bool) -> dict:
-    results: dict = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+def collect(root: Path, repeats: int, sampler_repeats: int, quick: bool) -> dict:
+    results: dict = {
+        "machine": machine(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+    }
     print("== world generation (demo preset)", flush=True)
     results["generation"] = bench_generation(repeats)
     print("== preprocessing (demo world, 2 workers)", flush=True)
-    runs = [run_module("bench.bench_preprocess", preset="demo", workers=2, root=str(root)) for _ in range(repeats)]
+    runs = [
+        run_module("bench.bench_preprocess", preset="demo", workers=2, root=str(root))
+        for _ in range(repeats)
+    ]
     results["preprocess"] = {
         "runs": runs,
         "samples_per_second_median": statistics.median(r["samples_per_second"] for r in runs),
@@ -113,15 +133,19 @@ def collect(root: Path, repeats: int, quick: bool) -> dict:
         agents=1000 if quick else 9041,
         proposals=120,
         k=10,
-        repeats=1 if quick else repeats,
+        repeats=1 if quick else sampler_repeats,
         loop_agents=20 if quick else 100,
     )
     members = root / "members" / "pgp" / "deterministic" / "seed=3" / "member.yaml"
     if members.exists():
         print("== evaluate.py ensemble=4x_mixed", flush=True)
-        results["evaluate"] = run_module("bench.bench_evaluate", root=str(root), repeats=1 if quick else repeats)
+        results["evaluate"] = run_module(
+            "bench.bench_evaluate", root=str(root), repeats=1 if quick else repeats
+        )
     else:
-        results["evaluate"] = {"skipped": f"no trained 4x_mixed members under {root} (run make demo first)"}
+        results["evaluate"] = {
+            "skipped": f"no trained 4x_mixed members under {root} (run make demo first)"
+        }
     return results
 
 
@@ -206,10 +230,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", default="artifacts", type=Path)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--quick", action="store_true", help="small sizes, one repeat (a smoke run)")
+    parser.add_argument(
+        "--sampler-repeats", type=int, default=1, help="repeats of the (minutes-long) sampler table"
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="small sizes, one repeat (a smoke run)"
+    )
     parser.add_argument("--write", type=Path, help="render the results into this markdown file")
     args = parser.parse_args()
-    results = collect(args.root, args.repeats, args.quick)
+    results = collect(args.root, args.repeats, args.sampler_repeats, args.quick)
     out = args.root / "bench" / "results.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".json.tmp")

@@ -14,6 +14,7 @@ force: false                 # replace an existing results/<name>/
 submission: false            # also write submission.json (table1)
 seed: 0                      # torch seed set before every sampler call
 device: auto                 # auto = cuda when available, else cpu
+threads: 1                   # torch CPU threads (null = torch's default; more thrash on 2 shared cores)
 offroad: true                # off-road rate (needs the manifest's dataroot maps)
 miss_threshold: 2.0          # metres, the devkit's MissRateTopK tolerance
 oracle: true                 # the oracle row (Bayes-optimal selection) when targets have futures

@@ -8,6 +8,8 @@ defaults:
 
 seed: ???            # required: one seed = one ensemble member
 force: false         # retrain a member that is already complete
+threads: 1           # torch CPU threads (null = torch's default). On a shared 2-core machine
+                     # more threads thrash: 345 vs 12 samples/s measured with 1 vs 2.
 predict_splits: [val, train_val]
 monitor: val/minADE_5
 extra_callbacks: []  # Lightning callbacks as {_target_: ...} dicts

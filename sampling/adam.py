@@ -17,11 +17,11 @@ from __future__ import annotations
 import torch
 
 from sampling.cells import gather_traj
-from sampling.risk import Risk, agent_chunks, level_risk
+from sampling.risk import Risk, agent_chunks, level_risk, time_mean
 
 Levels = tuple[tuple[int, float], ...]
 METRIC_TERMS = ("ade", "fde")
-ADAM_CHUNK_ELEMENTS = 1 << 24
+ADAM_CHUNK_ELEMENTS = 1 << 22  # ~290 agents at S=120, k=10, T=12: fastest per step on CPU
 BOUND_SLACK = 1e-5  # metres: float rounding in the bounds never hides a reassignment
 
 
@@ -49,6 +49,44 @@ def _nearest_two(d: torch.Tensor):
     return idx[..., 0], val[..., 0], val[..., 1]
 
 
+def flat_assignment(assign: torch.Tensor, k: int) -> torch.Tensor:
+    """Assignment [A,S] as row indices [A*S] into centres viewed as [A*k, ...]."""
+    offset = torch.arange(0, assign.shape[0] * k, k, device=assign.device)[:, None]
+    return (assign + offset).view(-1)
+
+
+def scatter_centres(pair: torch.Tensor, assign: torch.Tensor, k: int) -> torch.Tensor:
+    """Sum per-proposal tensors [A,S,T,2] into their assigned centres: [A,k,T,2]."""
+    a, s = assign.shape
+    out = pair.new_zeros(a * k, pair[0, 0].numel())
+    out.index_add_(0, flat_assignment(assign, k), pair.reshape(a * s, -1))
+    return out.view(a, k, *pair.shape[2:])
+
+
+def ade_matched(y, c, assign, scale=None):
+    """ADE [A,S] of each proposal y [A,S,T,2] to its assigned centre in c [A,k,T,2] and,
+    given scale [A,S], the gradient of sum_s scale_s ADE_s with respect to c.
+
+    The inner loop of paper mode, so written for few memory passes: one flat row gather,
+    in-place arithmetic, 1/d from one rsqrt, and one index_add per centre row. A zero
+    distance has a zero difference, so its gradient is 0 (a subgradient)."""
+    a, s, t, _ = y.shape
+    k = c.shape[1]
+    flat = flat_assignment(assign, k)
+    diff = c.reshape(a * k, 2 * t).index_select(0, flat).view(a, s, t, 2).sub_(y)
+    sq = diff[..., 0] * diff[..., 0]
+    sq.addcmul_(diff[..., 1], diff[..., 1])  # [A,S,T]
+    if scale is None:
+        return time_mean(sq.sqrt_()), None
+    inv = sq.clamp_min_(1e-24).rsqrt()
+    loss = time_mean(sq.mul_(inv))
+    inv.mul_(scale[:, :, None] * (1.0 / t))
+    # Broadcasting over the trailing pair dimension is slow; expand to a contiguous pair.
+    diff.mul_(inv[..., None].expand(a, s, t, 2))
+    grad = c.new_zeros(a * k, 2 * t).index_add_(0, flat, diff.view(a * s, 2 * t))
+    return loss, grad.view_as(c)
+
+
 class NearestCentre:
     """Exact nearest-centre assignment [A,S] among the first `size` centres for one term."""
 
@@ -67,25 +105,31 @@ class NearestCentre:
         if not self.bounded:
             self.refresh_all(y, c)
             return
-        stale = self.upper > self.lower - BOUND_SLACK
-        if not stale.any():
+        stale = (self.upper > self.lower - BOUND_SLACK).view(-1).nonzero()[:, 0]
+        if stale.numel() == 0:
             return
-        ai, si = stale.nonzero(as_tuple=True)
-        d = self.risk.term_loss(self.name, y[ai, si][:, None], c[ai, : self.size])[:, 0]
-        assign, upper, lower = _nearest_two(d)
-        self.assign[ai, si], self.upper[ai, si], self.lower[ai, si] = assign, upper, lower
+        a, s = self.assign.shape
+        # Flat row gathers (index_select) are much cheaper than 2-d advanced indexing here.
+        ai = stale.div(s, rounding_mode="floor")
+        ys = y.reshape(a * s, *y.shape[2:]).index_select(0, stale)[:, None]
+        cs = c[:, : self.size].index_select(0, ai)
+        assign, upper, lower = _nearest_two(self.risk.term_loss(self.name, ys, cs)[:, 0])
+        self.assign.view(-1).index_copy_(0, stale, assign)
+        self.upper.view(-1).index_copy_(0, stale, upper)
+        self.lower.view(-1).index_copy_(0, stale, lower)
 
     def matched(self, y: torch.Tensor, c: torch.Tensor, scale: torch.Tensor | None = None):
         """Loss [A,S] to the assigned centre and, given per-proposal scale [A,S], the
         gradient of sum_s scale_s loss_s with respect to c [A,k,T,2]; tightens the upper bound."""
-        matched = gather_traj(c, self.assign)
-        if scale is None:
-            loss, grad = self.risk.matched_loss(self.name, y, matched), None
+        if self.name == "ade":
+            loss, grad = ade_matched(y, c, self.assign, scale)
         else:
-            loss, pair_grad = self.risk.matched_loss_grad(self.name, y, matched, scale)
-            # Sum per centre as a matmul with the one-hot assignment (faster than scatter_add).
-            onehot = torch.nn.functional.one_hot(self.assign, c.shape[1]).to(c.dtype)
-            grad = torch.bmm(onehot.transpose(1, 2), pair_grad.flatten(2)).view_as(c)
+            matched = gather_traj(c, self.assign)
+            if scale is None:
+                loss, grad = self.risk.matched_loss(self.name, y, matched), None
+            else:
+                loss, pair_grad = self.risk.matched_loss_grad(self.name, y, matched, scale)
+                grad = scatter_centres(pair_grad, self.assign, c.shape[1])
         self.upper = loss.clone()
         return loss, grad
 

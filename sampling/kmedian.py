@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import torch
 
-from sampling.adam import NearestCentre
+from sampling.adam import NearestCentre, scatter_centres
 from sampling.cells import gather_traj
 from sampling.kmeans import nms_indices, sample_index
 from sampling.risk import Risk, agent_chunks, norm2, pairwise_ade
 
 Levels = tuple[tuple[int, float], ...]
+GREEDY_CHUNK_ELEMENTS = 1 << 20
 COINCIDENT = (
     1e-6  # metres: a centre this close to a proposal sits on it (Weiszfeld's singular case)
 )
@@ -31,7 +32,7 @@ COINCIDENT = (
 
 
 def greedy_facility_location(
-    traj: torch.Tensor, weight: torch.Tensor, k: int, time_stride: int = 4
+    traj: torch.Tensor, weight: torch.Tensor, k: int, time_stride: int = 12
 ) -> torch.Tensor:
     """Greedy k-median over the proposals as candidate centres: each step adds the proposal
     that lowers sum_s w_s min_j ADE(y_s, c_j) most. Nested by construction (the first pick
@@ -43,18 +44,23 @@ def greedy_facility_location(
     steps = traj[:, :, time_stride - 1 :: time_stride] if time_stride > 1 else traj
     s = traj.shape[1]
     picks = []
-    for sl in agent_chunks(traj.shape[0], s * s * steps.shape[2]):
+    # Small chunks: the [chunk, S, S] tables then stay in the core's cache across the k picks.
+    for sl in agent_chunks(traj.shape[0], s * s * steps.shape[2], GREEDY_CHUNK_ELEMENTS):
         y, w = steps[sl], weight[sl]
         rows = torch.arange(y.shape[0], device=y.device)
-        d = pairwise_ade(y, y)  # [a, S(proposal), S(candidate)]
+        d = pairwise_ade(y, y)  # [a, S(proposal), S(candidate)], symmetric
         open_ = w > 0
         nearest = torch.full_like(w, float("inf"))
+        capped = torch.empty_like(d)
         chunk = []
-        for _ in range(k):
-            cost = torch.bmm(w[:, None, :], torch.minimum(nearest[:, :, None], d))[:, 0]
-            j = cost.masked_fill(~open_, float("inf")).argmin(-1)
+        for pick in range(k):
+            if pick:
+                torch.minimum(nearest[:, :, None], d, out=capped)
+            cost = torch.bmm(w[:, None, :], capped if pick else d)[:, 0]
+            j = cost.masked_fill_(~open_, float("inf")).argmin(-1)
             open_[rows, j] = False
-            nearest = torch.minimum(nearest, d[rows, :, j])
+            # d is symmetric, so the picked column is a contiguous row.
+            nearest = torch.minimum(nearest, d[rows, j])
             chunk.append(j)
         picks.append(torch.stack(chunk, 1))
     return torch.cat(picks)
@@ -87,7 +93,7 @@ def weighted_farthest(
 
 
 def initial_indices(
-    name: str, traj, weight, k, nms_threshold: float, generator, time_stride: int = 4
+    name: str, traj, weight, k, nms_threshold: float, generator, time_stride: int = 12
 ) -> torch.Tensor:
     if name == "greedy":
         return greedy_facility_location(traj, weight, k, time_stride)
@@ -111,8 +117,8 @@ def weiszfeld_step(
     weight sitting on it), so a step never increases the per-centre objective.
 
     y [A,S,T,2]; centres [A,k,T,2]; contributions: (assignment [A,S], weight [A,S]) pairs.
-    Per-centre sums are one batched matmul with the one-hot assignment (faster than
-    scatter_add on CPU).
+    Per-centre sums are one flat index_add over the assignment (faster than a one-hot matmul
+    or scatter_add on CPU).
     """
     a, s, t, _ = y.shape
     k = centres.shape[1]
@@ -123,8 +129,7 @@ def weiszfeld_step(
         inv = torch.where(coincident, 0.0, w[:, :, None] / dist.clamp_min(COINCIDENT))
         on = torch.where(coincident, w[:, :, None], 0.0)
         features = torch.cat([(inv[..., None] * y).reshape(a, s, 2 * t), inv, on], -1)
-        onehot = torch.nn.functional.one_hot(assign, k).to(y.dtype).transpose(1, 2)  # [A,k,S]
-        part = torch.bmm(onehot, features)
+        part = scatter_centres(features, assign, k)  # [A,k,4T]
         sums = part if sums is None else sums + part
     num = sums[..., : 2 * t].reshape(a, k, t, 2)
     den, on_point = sums[..., 2 * t : 3 * t], sums[..., 3 * t :]

@@ -38,7 +38,7 @@ from sampling.validation import check_inputs
 
 DEFAULT_ORDER_LEVELS = {1: 1.0, 5: 1.0, 10: 1.0}
 INIT_SEQUENCE = ("greedy", "nms", "farthest")
-SOLVER_CHUNK_ELEMENTS = 1 << 24
+SOLVER_CHUNK_ELEMENTS = 1 << 21  # ~145 agents: Lloyd's passes stay near the L2 cache
 
 
 @dataclass
@@ -68,9 +68,9 @@ class MBRM:
         # default mode
         restarts: int = 1,
         max_iter: int = 100,
-        tol: float = 1e-3,
+        tol: float = 2e-2,
         weiszfeld_iters: int = 1,
-        greedy_time_stride: int = 4,
+        greedy_time_stride: int = 12,
         nms_threshold: float = 2.0,
         polish_steps: int | None = None,
         polish_lr: float = 0.02,

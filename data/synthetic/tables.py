@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from data.devkit import TABLES  # the 13 tables the devkit requires
 from data.synthetic.scene import FRAMES, SceneTracks  # noqa: F401 (SceneTracks: annotation)
 from data.synthetic.tokens import TokenMaker
 
@@ -38,24 +39,7 @@ def build_tables(
 ) -> tuple[dict, dict]:
     """All tables and the prediction split {scene name: ["<instance>_<sample>", ...]}."""
     tok = TokenMaker(seed, "tables")
-    t: dict[str, list] = {
-        k: []
-        for k in [
-            "category",
-            "attribute",
-            "visibility",
-            "instance",
-            "sensor",
-            "calibrated_sensor",
-            "ego_pose",
-            "log",
-            "scene",
-            "sample",
-            "sample_data",
-            "sample_annotation",
-            "map",
-        ]
-    }
+    t: dict[str, list] = {k: [] for k in TABLES}
     cat_tok = {name: tok("category", name) for name in CATEGORIES}
     t["category"] = [
         {"token": cat_tok[n], "name": n, "description": d} for n, d in CATEGORIES.items()
