@@ -22,12 +22,21 @@ FAMILIES = "lapred,laformer,pgp"
 
 
 def run(title: str, *args: str) -> float:
-    print(f"\n=== {title} ===\n$ python {' '.join(args)}", flush=True)
+    return run_parallel(title, [list(args)])
+
+
+def run_parallel(title: str, commands: list[list[str]]) -> float:
+    """Run commands side by side (one torch thread each) and wait for all of them."""
+    print(f"\n=== {title} ===", flush=True)
+    for args in commands:
+        print(f"$ python {' '.join(args)}", flush=True)
     start = time.perf_counter()
-    result = subprocess.run([sys.executable, *args])
-    if result.returncode != 0:
-        print(f"demo: step '{title}' failed (exit {result.returncode}); see the message above.")
-        sys.exit(result.returncode)
+    processes = [subprocess.Popen([sys.executable, *args]) for args in commands]
+    codes = [process.wait() for process in processes]
+    failed = [code for code in codes if code != 0]
+    if failed:
+        print(f"demo: step '{title}' failed (exit {failed[0]}); see the message above.")
+        sys.exit(failed[0])
     seconds = time.perf_counter() - start
     print(f"--- {title}: {seconds:.1f} s", flush=True)
     return seconds
@@ -50,6 +59,18 @@ def summary(root: Path, timings: dict[str, float]) -> None:
         print(table.read_text())
 
 
+def train_sweep(root: Path, tag: str, *overrides: str) -> list[str]:
+    """One `train.py -m` multirun with its own Hydra sweep folder and one loader worker."""
+    return [
+        "train.py",
+        "-m",
+        *overrides,
+        f"paths.root={root}",
+        "data.num_workers=1",
+        f"hydra.sweep.dir={root}/hydra/demo-{tag}",
+    ]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", default="artifacts", help="where worlds, members and results go")
@@ -58,21 +79,61 @@ def main() -> None:
     root = Path(args.root)
     world = root / "worlds" / "demo-seed0"
     common = [f"paths.root={root}"]
-    seeds = ",".join(str(s) for s in range(args.seeds))
     timings: dict[str, float] = {}
 
     if not (world / "world.json").exists():
-        timings["world"] = run("Generate the demo world", "-m", "data.synthetic", "--out", str(world), "--preset", "demo", "--seed", "0")
-    timings["baselines"] = run("Devkit baselines on val", "-m", "data.synthetic.baselines", "--dataroot", str(world))
-    timings["preprocess"] = run("Preprocess train, train_val, val", "-m", "data.preprocess", *common)
+        timings["world"] = run(
+            "Generate the demo world",
+            "-m",
+            "data.synthetic",
+            "--out",
+            str(world),
+            "--preset",
+            "demo",
+            "--seed",
+            "0",
+        )
+    timings["baselines"] = run(
+        "Devkit baselines on val", "-m", "data.synthetic.baselines", "--dataroot", str(world)
+    )
+    timings["preprocess"] = run(
+        "Preprocess train, train_val, val", "-m", "data.preprocess", *common
+    )
     timings["train cv"] = run("Constant-velocity floor", "train.py", "model=cv", "seed=0", *common)
-    timings["train members"] = run("Train 4x_mixed members", "train.py", "-m", f"model={FAMILIES}", f"seed={seeds}", *common)
-    timings["train dropout"] = run("Train MC-dropout variants", "train.py", "-m", f"model={FAMILIES}", "variant=dropout", "seed=0", *common)
-    timings["table1"] = run("Table I (4x_mixed)", "evaluate.py", "ensemble=4x_mixed", "force=true", *common)
-    timings["table2"] = run("Table II (compositions)", "evaluate.py", "experiment=table2", "force=true", *common)
+    # Two training processes side by side: one torch thread each uses both cores without
+    # the thrashing that two threads in one process suffer on a shared machine.
+    halves = [",".join(str(s) for s in range(args.seeds)[i::2]) for i in range(2)]
+    timings["train members"] = run_parallel(
+        "Train 4x_mixed members",
+        [
+            train_sweep(root, f"members{i}", f"model={FAMILIES}", f"seed={half}")
+            for i, half in enumerate(halves)
+            if half
+        ],
+    )
+    timings["train dropout"] = run_parallel(
+        "Train MC-dropout variants",
+        [
+            train_sweep(root, "dropout0", "model=lapred,laformer", "variant=dropout", "seed=0"),
+            train_sweep(root, "dropout1", "model=pgp", "variant=dropout", "seed=0"),
+        ],
+    )
+    timings["members report"] = run(
+        "Members: quality and disagreement", "-m", "ensemble.member_report", "--root", str(root)
+    )
+    timings["table1"] = run(
+        "Table I (4x_mixed)", "evaluate.py", "ensemble=4x_mixed", "force=true", *common
+    )
+    timings["table2"] = run(
+        "Table II (compositions)", "evaluate.py", "experiment=table2", "force=true", *common
+    )
     timings["sweep"] = run(
-        "Fig. 2 (proposal sweep)", "evaluate.py", "experiment=proposal_sweep", "force=true",
-        f"experiment.max_members_per_family={args.seeds}", *common,
+        "Fig. 2 (proposal sweep)",
+        "evaluate.py",
+        "experiment=proposal_sweep",
+        "force=true",
+        f"experiment.max_members_per_family={args.seeds}",
+        *common,
     )
     summary(root, timings)
     (root / "demo-timings.json").write_text(json.dumps(timings, indent=2))

@@ -328,9 +328,10 @@ def test_preprocess_cli_reports_bad_input_in_one_line(tmp_path):
         text=True,
         timeout=120,
     )
-    assert proc.returncode == 1
+    assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: dataroot") and "missing" in lines[0]
+    assert len(lines) == 1 and lines[0].startswith("data.preprocess: error: dataroot")
+    assert "missing" in lines[0]
 
 
 def test_lane_graph_follows_the_devkit_map(tiny_datamodule, tiny_world):
