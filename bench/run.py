@@ -160,6 +160,7 @@ def render(results: dict) -> str:
         "",
         f"- Machine: {results['machine']}",
         f"- Date: {results['date']}",
+        "- GPU: none was lent to the session that measured this file, so every number is CPU.",
         "",
         "## Synthetic world and preprocessing",
         "",
