@@ -59,6 +59,24 @@ def summary(root: Path, timings: dict[str, float]) -> None:
         print(table.read_text())
 
 
+def up_to_date(result: Path, root: Path) -> bool:
+    """A result newer than every member's proposals: a rerun can reuse it."""
+    done = result / "results.json"
+    if not done.exists():
+        return False
+    newest = max((p.stat().st_mtime for p in root.glob("members/*/*/*/proposals/*.npz")), default=0)
+    return done.stat().st_mtime > newest
+
+
+def evaluate(
+    timings: dict, key: str, title: str, result: Path, root: Path, *overrides: str
+) -> None:
+    if up_to_date(result, root):
+        print(f"\n=== {title} ===\n{result} is newer than every member's proposals: reused")
+        return
+    timings[key] = run(title, "evaluate.py", *overrides, "force=true", f"paths.root={root}")
+
+
 def train_sweep(root: Path, tag: str, *overrides: str) -> list[str]:
     """One `train.py -m` multirun with its own Hydra sweep folder and one loader worker."""
     return [
@@ -121,19 +139,26 @@ def main() -> None:
     timings["members report"] = run(
         "Members: quality and disagreement", "-m", "ensemble.member_report", "--root", str(root)
     )
-    timings["table1"] = run(
-        "Table I (4x_mixed)", "evaluate.py", "ensemble=4x_mixed", "force=true", *common
+    results = root / "results"
+    evaluate(
+        timings,
+        "table1",
+        "Table I (4x_mixed)",
+        results / "table1-4x_mixed",
+        root,
+        "ensemble=4x_mixed",
     )
-    timings["table2"] = run(
-        "Table II (compositions)", "evaluate.py", "experiment=table2", "force=true", *common
+    evaluate(
+        timings, "table2", "Table II (compositions)", results / "table2", root, "experiment=table2"
     )
-    timings["sweep"] = run(
+    evaluate(
+        timings,
+        "sweep",
         "Fig. 2 (proposal sweep)",
-        "evaluate.py",
+        results / "proposal_sweep",
+        root,
         "experiment=proposal_sweep",
-        "force=true",
         f"experiment.max_members_per_family={args.seeds}",
-        *common,
     )
     summary(root, timings)
     (root / "demo-timings.json").write_text(json.dumps(timings, indent=2))
