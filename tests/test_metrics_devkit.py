@@ -25,26 +25,12 @@ MAP = "singapore-onenorth"  # its drivable area (tests/test_metrics_offroad.py):
 SAMPLES, AGENTS = 20, 6
 
 
+from data.devkit import TABLES  # noqa: E402
+
+
 def write_tables(root, version="v1.0-trainval"):
     """The 13 tables of a one-scene world; returns the prediction tokens written."""
-    tables = {
-        name: []
-        for name in [
-            "category",
-            "attribute",
-            "visibility",
-            "instance",
-            "sensor",
-            "calibrated_sensor",
-            "ego_pose",
-            "log",
-            "scene",
-            "sample",
-            "sample_data",
-            "sample_annotation",
-            "map",
-        ]
-    }
+    tables = {name: [] for name in TABLES}
     tables["category"].append({"token": "cat0", "name": "vehicle.car", "description": ""})
     tables["visibility"].append({"token": "4", "level": "v80-100", "description": ""})
     tables["sensor"].append({"token": "sen0", "channel": "LIDAR_TOP", "modality": "lidar"})

@@ -19,26 +19,13 @@ from nuscenes.map_expansion import arcline_path_utils
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.prediction import PredictHelper
 
+from data.devkit import TABLES as DEVKIT_TABLES  # noqa: E402
 from data.synthetic import PRESETS, WorldError, generate_world
 from data.synthetic.presets import CANVAS
 from data.synthetic.stats import endpoint_groups, multimodal_share
 
 ROOT = Path(__file__).resolve().parents[1]
-TABLES = [
-    "category",
-    "attribute",
-    "visibility",
-    "instance",
-    "sensor",
-    "calibrated_sensor",
-    "ego_pose",
-    "log",
-    "scene",
-    "sample",
-    "sample_data",
-    "sample_annotation",
-    "map",
-]
+TABLES = list(DEVKIT_TABLES)
 
 
 @pytest.fixture(scope="module")
