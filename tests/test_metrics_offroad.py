@@ -19,27 +19,11 @@ from nuscenes.eval.prediction.metrics import OffRoadRate, RowMean
 from nuscenes.map_expansion.map_api import NuScenesMap
 
 import metrics
+from data.synthetic.map_writer import LIST_LAYERS  # the layers every expansion map has
 from metrics import offroad
 from metrics.errors import MetricsError
 
 CANVAS = {"singapore-onenorth": [1585.6, 2025.0], "boston-seaport": [2979.5, 2118.1]}
-LIST_LAYERS = [
-    "polygon",
-    "line",
-    "node",
-    "drivable_area",
-    "road_segment",
-    "road_block",
-    "lane",
-    "ped_crossing",
-    "walkway",
-    "stop_line",
-    "carpark_area",
-    "road_divider",
-    "lane_divider",
-    "traffic_light",
-    "lane_connector",
-]
 
 # Drivable areas (x0, y0, x1, y1) per map, and holes cut out of the first one.
 AREAS = {
