@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat requirements.txt | cksum | cut -d' ' -f1)
 
-.PHONY: setup demo test test-all lint format bench clean
+.PHONY: setup demo test test-all test-slurm lint format bench clean
 
 $(STAMP): requirements.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,11 @@ test: setup
 
 test-all: setup
 	$(PY) -m pytest -q -m ""
+
+# The optional SLURM launcher, exercised through submitit's local executor.
+test-slurm: setup
+	$(PY) -m pip install -q -r requirements-slurm.txt
+	$(PY) -m pytest -q -m "" tests/test_train.py -k submitit
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -22,6 +22,7 @@ from pathlib import Path
 import hydra
 import lightning as L
 import torch
+import yaml
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig, OmegaConf
@@ -86,6 +87,30 @@ def member_is_complete(member_dir: Path, splits: list[str]) -> bool:
     if not (member_dir / MEMBER_FILE).exists():
         return False
     return all((member_dir / "proposals" / f"{split}.npz").exists() for split in splits)
+
+
+def _flatten(tree, prefix: str = "") -> dict:
+    if not isinstance(tree, dict):
+        return {prefix: tree}
+    out = {}
+    for key, value in tree.items():
+        out.update(_flatten(value, f"{prefix}.{key}" if prefix else str(key)))
+    return out
+
+
+def config_changes(member_dir: Path, cfg: DictConfig) -> list[str]:
+    """Keys of the model and variant configs that differ from those a complete member
+    was trained with (its member.yaml): such a member is stale, not complete."""
+    try:
+        stored = yaml.safe_load((member_dir / MEMBER_FILE).read_text()).get("config", {})
+    except (OSError, yaml.YAMLError, AttributeError):
+        return ["member.yaml (unreadable)"]
+    changes = []
+    for section in ("model", "variant"):
+        now = _flatten(OmegaConf.to_container(cfg[section], resolve=True), section)
+        then = _flatten(stored.get(section, {}), section)
+        changes += sorted(k for k in now.keys() | then.keys() if now.get(k) != then.get(k))
+    return changes
 
 
 def check_config(cfg: DictConfig) -> None:
@@ -159,7 +184,15 @@ def train_member(cfg: DictConfig) -> Path:
     member_dir = Path(cfg.member_dir)
     splits = list(cfg.predict_splits)
     label = f"{cfg.model.name}/{cfg.variant.name}/seed={cfg.seed}"
-    if member_is_complete(member_dir, splits) and not cfg.force:
+    complete = member_is_complete(member_dir, splits)
+    changes = config_changes(member_dir, cfg) if complete and not cfg.force else []
+    if changes:
+        shown = ", ".join(changes[:6]) + (" ..." if len(changes) > 6 else "")
+        raise UsageError(
+            f"member {label} at {member_dir} was trained with another config ({shown} "
+            "differ); force=true retrains it, or choose another paths.root"
+        )
+    if complete and not cfg.force:
         print(
             f"train.py: member {label} is complete at {member_dir}; skipping (force=true retrains)"
         )

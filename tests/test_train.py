@@ -94,6 +94,18 @@ def test_complete_member_is_skipped(root, capsys):
     assert (member / "member.yaml").stat().st_mtime_ns == stamp
 
 
+def test_member_trained_with_another_config_is_refused_not_reused(tmp_path):
+    from cli import UsageError
+
+    member = _train(tmp_path, "model=cv", "seed=0")
+    stamp = (member / "member.yaml").stat().st_mtime_ns
+    with pytest.raises(UsageError, match=r"another config \(model.max_epochs differ\)"):
+        _train(tmp_path, "model=cv", "seed=0", "model.max_epochs=2")
+    assert (member / "member.yaml").stat().st_mtime_ns == stamp  # nothing lost
+    _train(tmp_path, "model=cv", "seed=0", "model.max_epochs=2", "force=true")
+    assert (member / "member.yaml").stat().st_mtime_ns != stamp
+
+
 def test_same_seed_same_member(tmp_path):
     a = _train(tmp_path / "a", "model=lapred", "seed=5")
     b = _train(tmp_path / "b", "model=lapred", "seed=5")
@@ -177,3 +189,29 @@ def test_ddp_two_cpu_processes(tmp_path):
     member = tmp_path / "members" / "lapred" / "deterministic" / "seed=0"
     assert (member / "member.yaml").exists()
     assert load_proposals(member / "proposals" / "val.npz").traj.shape[-1] == 2
+
+
+@pytest.mark.slow
+def test_multirun_through_the_submitit_launcher(tmp_path):
+    """The SLURM path without a cluster: the same hydra-submitit-launcher plugin with its
+    local executor runs one job per member (`make test-slurm` installs the plugin)."""
+    pytest.importorskip(
+        "hydra_plugins.hydra_submitit_launcher",
+        reason="optional plugin not installed: pip install -r requirements-slurm.txt",
+    )
+    result = run_cli(
+        "train.py",
+        "-m",
+        "hydra/launcher=submitit_local",
+        "hydra.launcher.timeout_min=10",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        f"paths.root={tmp_path}",
+        "model=cv",
+        "seed=0,1",
+        *FAST,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    for seed in (0, 1):
+        member = tmp_path / "members" / "cv" / "deterministic" / f"seed={seed}"
+        assert load_proposals(member / "proposals" / "val.npz").traj.shape[-1] == 2
+    assert list((tmp_path / "sweep" / ".submitit").glob("*/*_result.pkl"))  # submitit ran them
