@@ -9,6 +9,11 @@ one process on the same data and thread setting. The paper's Algorithm 1 run age
 in a Python loop is timed on a subset (--loop-agents) and extrapolated linearly to all
 agents (the loop's cost per agent does not depend on the number of agents). Risk is
 E_q[minADE_k] (sampling.expected_risk), averaged over agents.
+
+Paper mode runs as configured by default (kernel="native": the fused C kernel of
+sampling/adam_kernel.py) and, for comparison, on the eager torch path. The kernel's one-off
+build (a C compiler run, once per process) is timed separately and reported, with the
+loop / paper-mode ratio also given with the build time added to paper mode's.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import sys
 import tempfile
@@ -26,17 +32,20 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sampling import expected_risk, get_sampler  # noqa: E402
+from sampling import adam_kernel, expected_risk, get_sampler  # noqa: E402
 from sampling.paper import paper_loop, random_init  # noqa: E402
 from sampling.synthetic import synthetic_proposals  # noqa: E402
 
 MODES_PER_MEMBER = 10
+PAPER = "MBRM paper mode (batched)"
+PAPER_EAGER = "MBRM paper mode (batched, eager torch)"
 
 # (row label, sampler name, options)
 SAMPLERS = [
     ("MBRM default (ours)", "mbrm", {}),
     ("MBRM default, 3 restarts, tol 1e-4", "mbrm", {"restarts": 3, "tol": 1e-4}),
-    ("MBRM paper mode (batched)", "mbrm", {"mode": "paper"}),
+    (PAPER, "mbrm", {"mode": "paper"}),
+    (PAPER_EAGER, "mbrm", {"mode": "paper", "kernel": "eager"}),
     ("NMS+KMeans", "nms_kmeans", {}),
     ("KMeans", "kmeans", {}),
     ("Top-k", "topk", {}),
@@ -59,6 +68,24 @@ def _time(fn, repeats: int):
     return statistics.median(walls), statistics.median(cpus), out
 
 
+def time_kernel_build() -> dict:
+    """A fresh build of paper mode's C kernel: wall seconds and CPU seconds (this process
+    plus the compiler's child processes)."""
+
+    def cpu() -> float:
+        child = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return time.process_time() + child.ru_utime + child.ru_stime
+
+    wall, start = time.perf_counter(), cpu()
+    built = adam_kernel.build(rebuild=True)
+    return {
+        "available": built.lib is not None,
+        "wall_seconds": time.perf_counter() - wall,
+        "cpu_seconds": cpu() - start,
+        "error": built.error,
+    }
+
+
 def run_benchmark(
     agents: int = 9041,
     proposals: int = 120,
@@ -73,6 +100,11 @@ def run_benchmark(
         raise ValueError(f"--proposals must be a multiple of {MODES_PER_MEMBER} (members x modes)")
     traj, weight = synthetic_proposals(
         agents, proposals // MODES_PER_MEMBER, MODES_PER_MEMBER, seed=seed
+    )
+    build = time_kernel_build()
+    log(
+        f"native kernel build: wall {build['wall_seconds']:.2f} s cpu {build['cpu_seconds']:.2f} s"
+        + ("" if build["available"] else f" (unavailable: {build['error']})")
     )
     rows, risks = [], {}
     for label, name, options in SAMPLERS:
@@ -119,13 +151,20 @@ def run_benchmark(
     log(f"paper loop ({n} agents): wall {wall:.2f} s cpu {cpu:.2f} s -> x{scale:.1f} extrapolated")
 
     by = {r["method"]: r for r in rows}
-    paper, ours = by["MBRM paper mode (batched)"], by["MBRM default (ours)"]
-    paper_risk, our_risk = risks["MBRM paper mode (batched)"], risks["MBRM default (ours)"]
+    loop, paper, eager = by[rows[2]["method"]], by[PAPER], by[PAPER_EAGER]
+    ours = by["MBRM default (ours)"]
+    paper_risk, our_risk = risks[PAPER], risks["MBRM default (ours)"]
     summary = {
-        "loop_over_batched_paper": by[rows[2]["method"]]["cpu_seconds"] / paper["cpu_seconds"],
+        "loop_over_batched_paper": loop["cpu_seconds"] / paper["cpu_seconds"],
         "paper_over_default": paper["cpu_seconds"] / ours["cpu_seconds"],
-        "loop_over_batched_paper_wall": rows[2]["wall_seconds"] / paper["wall_seconds"],
+        "loop_over_batched_paper_wall": loop["wall_seconds"] / paper["wall_seconds"],
         "paper_over_default_wall": paper["wall_seconds"] / ours["wall_seconds"],
+        "loop_over_batched_paper_with_build": loop["cpu_seconds"]
+        / (paper["cpu_seconds"] + build["cpu_seconds"]),
+        "loop_over_batched_paper_eager": loop["cpu_seconds"] / eager["cpu_seconds"],
+        "paper_eager_over_paper": eager["cpu_seconds"] / paper["cpu_seconds"],
+        "paper_eager_over_default": eager["cpu_seconds"] / ours["cpu_seconds"],
+        "paper_eager_risk_minus_paper_risk": float(risks[PAPER_EAGER].mean() - paper_risk.mean()),
         "default_risk_minus_paper_risk": float(our_risk.mean() - paper_risk.mean()),
         "fraction_agents_default_le_paper": float((our_risk <= paper_risk + 1e-6).float().mean()),
         "loop_subset_risk": float(loop_risk.mean()),
@@ -144,6 +183,7 @@ def run_benchmark(
             "cpu_count": os.cpu_count(),
             "torch": torch.__version__,
         },
+        "kernel_build": build,
         "rows": rows,
         "summary": summary,
     }
@@ -158,6 +198,7 @@ EVALUATE_SAMPLERS = [
     ("mbrm", {}),
     ("mbrm", {"ordered": True}),
     ("mbrm", {"mode": "paper"}),
+    ("mbrm", {"mode": "paper", "kernel": "eager"}),
     ("oracle", {}),
 ]
 
@@ -198,7 +239,7 @@ def evaluate_markdown(rows: list[dict], agents: int, ks=(1, 5, 10)) -> str:
 
 
 def markdown(result: dict) -> str:
-    cfg, s = result["config"], result["summary"]
+    cfg, s, build = result["config"], result["summary"], result["kernel_build"]
     lines = [
         f"Samplers, {cfg['agents']} agents x {cfg['proposals']} proposals, k={cfg['k']}, T={cfg['T']}, "
         f"{cfg['torch_threads']} torch thread(s), median of {cfg['repeats']} repeat(s); "
@@ -214,9 +255,18 @@ def markdown(result: dict) -> str:
     lines += [
         "",
         f"- per-agent loop / batched paper mode: {s['loop_over_batched_paper']:.1f}x CPU time "
-        f"({s['loop_over_batched_paper_wall']:.1f}x wall)",
+        f"({s['loop_over_batched_paper_wall']:.1f}x wall); "
+        f"{s['loop_over_batched_paper_with_build']:.1f}x CPU with the kernel build added "
+        f"({build['cpu_seconds']:.2f} s CPU, {build['wall_seconds']:.2f} s wall"
+        + ("" if build["available"] else f"; unavailable: {build['error']}")
+        + ")",
+        f"- per-agent loop / batched paper mode on the eager torch path: "
+        f"{s['loop_over_batched_paper_eager']:.1f}x CPU time (native kernel "
+        f"{s['paper_eager_over_paper']:.1f}x faster than eager; risk eager - native "
+        f"{s['paper_eager_risk_minus_paper_risk']:+.4f})",
         f"- batched paper mode / default mode: {s['paper_over_default']:.1f}x CPU time "
-        f"({s['paper_over_default_wall']:.1f}x wall)",
+        f"({s['paper_over_default_wall']:.1f}x wall); eager paper mode / default mode: "
+        f"{s['paper_eager_over_default']:.1f}x CPU time",
         f"- default risk - paper risk: {s['default_risk_minus_paper_risk']:+.4f} "
         f"(default <= paper on {100 * s['fraction_agents_default_le_paper']:.1f}% of agents)",
         f"- loop subset: loop risk {s['loop_subset_risk']:.4f} vs batched paper mode "

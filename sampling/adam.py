@@ -10,19 +10,27 @@ steps with triangle-inequality bounds (Hamerly's trick for k-means): a proposal'
 distances to all k centres are recomputed only when the upper bound on its assigned
 distance exceeds the lower bound on every other. This changes no iterate, only the cost.
 Adam is elementwise, so running it per agent chunk equals one batched run.
+
+kernel="native" (the default) runs the paper's case, ADE at one level on CPU, as one fused
+C kernel (sampling/adam_kernel.py: the same iterates, about 10x less CPU time); other risks,
+ordered levels, other devices, or a machine where the kernel cannot be built (one warning
+line) take the eager torch path below, which kernel="eager" forces.
 """
 
 from __future__ import annotations
 
 import torch
 
+from sampling import adam_kernel
 from sampling.cells import gather_traj
 from sampling.risk import Risk, agent_chunks, level_risk, time_mean
+from sampling.types import SamplingError
 
 Levels = tuple[tuple[int, float], ...]
 METRIC_TERMS = ("ade", "fde")
 ADAM_CHUNK_ELEMENTS = 1 << 22  # ~290 agents at S=120, k=10, T=12: fastest per step on CPU
 BOUND_SLACK = 1e-5  # metres: float rounding in the bounds never hides a reassignment
+KERNELS = ("native", "eager")
 
 
 def risk_of(traj, weight, centres, risk: Risk, levels: Levels) -> torch.Tensor:
@@ -171,12 +179,21 @@ def adam_refine(
     lr: float,
     keep_best: bool = True,
     chunk_elements: int = ADAM_CHUNK_ELEMENTS,
+    kernel: str = "native",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """`steps` Adam steps on the risk from `centres`. Returns (centres, risk [A]).
 
     keep_best=True returns, per agent, the best iterate seen (the start included), so the
     result is never worse than the start; False returns the last iterate (pure Alg. 1).
+    kernel: "native" (fused C kernel where it applies, see the module docstring) or "eager".
     """
+    lib = native_kernel(kernel, traj, centres, risk, levels)
+    if lib is not None:
+        # One ADE term at one level: its coefficients scale the weights.
+        scale = levels[0][1] * risk.terms[0][1]
+        return adam_kernel.adam_ade(
+            lib, traj, weight * scale, centres, steps, lr, keep_best, BOUND_SLACK
+        )
     per_agent = traj.shape[1] * centres.shape[1] * traj.shape[2]
     out_c, out_r = [], []
     for sl in agent_chunks(traj.shape[0], per_agent, chunk_elements):
@@ -184,6 +201,16 @@ def adam_refine(
         out_c.append(c)
         out_r.append(r)
     return torch.cat(out_c), torch.cat(out_r)
+
+
+def native_kernel(kernel: str, traj, centres, risk: Risk, levels: Levels):
+    """The fused kernel's library when `kernel` asks for it, it applies and it builds."""
+    if kernel not in KERNELS:
+        raise SamplingError(f"unknown adam kernel {kernel!r}; valid: {', '.join(KERNELS)}")
+    applies = risk.is_ade and len(levels) == 1 and levels[0][0] == centres.shape[1]
+    if kernel == "eager" or not applies or not adam_kernel.supported(traj, centres):
+        return None
+    return adam_kernel.build().lib
 
 
 def _refine_chunk(y, w, start, risk, levels, steps, lr, keep_best):

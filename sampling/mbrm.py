@@ -2,7 +2,9 @@
 
 - mode="paper": Algorithm 1, batched over agents: random initialisation (sampling/paper.py),
   Adam with lr 0.1 for 256 steps on the risk. keep_best=True (default) returns each agent's
-  best iterate, so the result is never worse than its initialisation.
+  best iterate, so the result is never worse than its initialisation. kernel="native"
+  (default) runs the ADE case as one fused C kernel, "eager" in torch (sampling/adam.py);
+  both compute the same iterates.
 - mode="default" (ours): the ADE risk is a weighted k-median problem (sampling/kmedian.py).
   `restarts` initialisations (1, the default: greedy facility location on the proposals'
   pairwise ADE; 2: + NMS picks; 3: + weighted farthest point; more: seeded random
@@ -27,7 +29,7 @@ from dataclasses import dataclass
 
 import torch
 
-from sampling.adam import adam_refine, risk_of
+from sampling.adam import KERNELS, adam_refine, risk_of
 from sampling.baselines import cpu_generator
 from sampling.cells import finalise, gather_traj
 from sampling.kmedian import initial_indices, lloyd_weiszfeld
@@ -65,6 +67,7 @@ class MBRM:
         keep_best: bool = True,
         init: str = "proposals",
         init_noise: float = 0.5,
+        kernel: str = "native",
         # default mode
         restarts: int = 1,
         max_iter: int = 100,
@@ -79,13 +82,15 @@ class MBRM:
             raise SamplingError(f"mbrm mode must be 'default' or 'paper', got {mode!r}")
         if restarts < 1:
             raise SamplingError(f"mbrm restarts must be >= 1, got {restarts}")
+        if kernel not in KERNELS:
+            raise SamplingError(f"mbrm kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
         self.mode = mode
         self.risk = Risk.parse(risk, tau)
         if ordered is True:
             ordered = DEFAULT_ORDER_LEVELS
         self.ordered = dict(ordered) if ordered else None
         self.seed, self.steps, self.lr, self.keep_best = seed, steps, lr, keep_best
-        self.init, self.init_noise = init, init_noise
+        self.init, self.init_noise, self.kernel = init, init_noise, kernel
         self.restarts, self.max_iter, self.tol = restarts, max_iter, tol
         self.weiszfeld_iters, self.nms_threshold = weiszfeld_iters, nms_threshold
         self.greedy_time_stride = greedy_time_stride
@@ -118,7 +123,15 @@ class MBRM:
                 start = random_init(traj, weight, k, self.seed, self.init, self.init_noise)
                 init_risk = risk_of(traj, weight, start, self.risk, levels)
                 centres, risk = adam_refine(
-                    traj, weight, start, self.risk, levels, self.steps, self.lr, self.keep_best
+                    traj,
+                    weight,
+                    start,
+                    self.risk,
+                    levels,
+                    self.steps,
+                    self.lr,
+                    self.keep_best,
+                    kernel=self.kernel,
                 )
                 return Solution(centres, risk, init_risk)
             return self._solve_default(traj, weight, k, levels)
@@ -173,5 +186,6 @@ class MBRM:
                 self.polish_steps,
                 self.polish_lr,
                 keep_best=True,
+                kernel=self.kernel,
             )
         return Solution(best_c, best_r, init_r)

@@ -5,7 +5,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from sampling import SAMPLERS, SamplingError, Selection, expected_risk, get_sampler
+from sampling import (
+    SAMPLERS,
+    SamplingError,
+    Selection,
+    adam_kernel,
+    expected_risk,
+    get_sampler,
+    native,
+)
 from sampling.adam import adam_refine
 from sampling.kmedian import lloyd_weiszfeld
 from sampling.mbrm import MBRM
@@ -185,14 +193,61 @@ def test_hand_written_gradient_matches_autograd(name):
     assert torch.allclose(grad, c.grad, atol=1e-10)
 
 
-def test_batched_paper_mode_equals_the_per_agent_loop():
+def needs_native_kernel():
+    if adam_kernel.build().lib is None:
+        pytest.skip("no C compiler here: the fused kernel is unavailable (eager path tested)")
+
+
+@pytest.mark.parametrize("kernel", ["eager", "native"])
+def test_batched_paper_mode_equals_the_per_agent_loop(kernel):
+    if kernel == "native":
+        needs_native_kernel()
     traj, weight = synthetic_proposals(agents=3, members=2, seed=4, dtype=torch.float64)
     init = random_init(traj, weight, 4, seed=0)
     loop = paper_loop(traj, weight, 4, steps=20, init=init)
     batched, _ = adam_refine(
-        traj, weight, init, Risk.parse("ade"), ((4, 1.0),), 20, 0.1, keep_best=False
+        traj, weight, init, Risk.parse("ade"), ((4, 1.0),), 20, 0.1, False, kernel=kernel
     )
     assert torch.allclose(loop, batched, atol=1e-9)
+
+
+@pytest.mark.parametrize("k,keep_best", [(1, True), (4, False), (4, True)])
+def test_native_kernel_equals_the_eager_path(k, keep_best):
+    """Same iterates in float64 (padding, a scaled risk, one or several centres); in float32
+    the same to rounding over a few steps. (Over hundreds of steps both paths drift apart
+    from the autograd loop and each other at the same rate: Adam's normalised steps amplify
+    rounding; the risks reached stay equal on average.)"""
+    needs_native_kernel()
+    traj, weight = padded_batch()
+    risk = Risk.parse({"ade": 2.0})
+    for dtype, steps, tol in ((torch.float64, 30, 1e-9), (torch.float32, 5, 1e-4)):
+        y, w = traj.to(dtype), weight.to(dtype)
+        y = torch.where((w > 0)[:, :, None, None], y, torch.zeros((), dtype=dtype))
+        init = random_init(y, w, k, seed=1)
+        runs = [
+            adam_refine(y, w, init, risk, ((k, 1.0),), steps, 0.1, keep_best, kernel=kernel)
+            for kernel in ("eager", "native")
+        ]
+        (eager_c, eager_r), (native_c, native_r) = runs
+        assert native_c.dtype == dtype and native_c.shape == init.shape
+        assert torch.allclose(native_c, eager_c, atol=tol)
+        assert torch.allclose(native_r, eager_r, atol=tol)
+        assert torch.allclose(native_r, expected_risk(native_c, y, w, risk), atol=tol)
+
+
+def test_native_kernel_falls_back_to_eager_with_one_warning(monkeypatch, caplog):
+    monkeypatch.setattr(native, "_BUILT", {})
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    traj, weight = synthetic_proposals(agents=3, members=2, seed=4)
+    init = random_init(traj, weight, 3, seed=0)
+    args = (traj, weight, init, Risk.parse("ade"), ((3, 1.0),), 8, 0.1)
+    with caplog.at_level("WARNING", logger="sampling.native"):
+        fallback = adam_refine(*args, kernel="native")
+        adam_refine(*args, kernel="native")  # a second call does not warn again
+    eager = adam_refine(*args, kernel="eager")
+    assert [r.levelname for r in caplog.records] == ["WARNING"]
+    assert "eager torch path" in caplog.records[0].getMessage()
+    assert torch.equal(fallback[0], eager[0]) and torch.equal(fallback[1], eager[1])
 
 
 def test_geometric_median_on_a_heavy_point_stays_on_it():
@@ -285,6 +340,8 @@ def test_bad_input_is_refused_clearly():
         get_sampler("best")
     with pytest.raises(SamplingError, match="unknown risk term"):
         get_sampler("mbrm", risk="offroad")
+    with pytest.raises(SamplingError, match="kernel must be one of native, eager"):
+        get_sampler("mbrm", mode="paper", kernel="gpu")
     with pytest.raises(SamplingError, match="bad options"):
         get_sampler("topk", threshold=1.0)
     # Padding may hold NaN: only weighted proposals must be finite.
