@@ -137,11 +137,21 @@ def build_trainer(
         monitor=cfg.monitor,
         mode="min",
         save_top_k=1,
-        save_last=True,
         enable_version_counter=False,
         save_on_train_epoch_end=True,  # after validation: the epoch is complete when resumed
     )
-    callbacks = [checkpoint, EpochSeed(cfg.seed), throughput]
+    # Every epoch's end, for resuming. Not ModelCheckpoint(save_last=True): since Lightning
+    # 2.6 that writes last.ckpt only when the monitored metric improves, so a run killed
+    # after its best epoch would redo every later epoch.
+    latest = ModelCheckpoint(
+        dirpath=member_dir / "checkpoints",
+        filename="last",
+        monitor=None,
+        save_top_k=1,
+        enable_version_counter=False,
+        save_on_train_epoch_end=True,
+    )
+    callbacks = [checkpoint, latest, EpochSeed(cfg.seed), throughput]
     callbacks += [hydra.utils.instantiate(extra) for extra in cfg.extra_callbacks]
     trainer_args = OmegaConf.to_container(cfg.trainer, resolve=True)
     if not model.automatic_optimization:  # e.g. the cv floor: nothing to clip

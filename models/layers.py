@@ -36,19 +36,6 @@ def scale_motion(x: torch.Tensor) -> torch.Tensor:
     return x / scale
 
 
-def constant_velocity_prior(hist: torch.Tensor, steps: int, dt: float = 0.5) -> torch.Tensor:
-    """[B, steps, 2]: the current speed (feature 2, NaN as 0) along the heading (+y).
-
-    Families may regress offsets from this anchor (``cv_anchor``) so that an untrained
-    head already extrapolates the motion and training spends its steps on turns and
-    speed changes.
-    """
-    speed = torch.nan_to_num(hist[:, -1, 2], nan=0.0)
-    t = torch.arange(1, steps + 1, device=hist.device, dtype=hist.dtype) * dt
-    y = speed.unsqueeze(1) * t
-    return torch.stack([torch.zeros_like(y), y], dim=-1)
-
-
 def with_mask_channel(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Zero the invalid steps and append the validity flag as one more feature."""
     m = mask.unsqueeze(-1).to(x.dtype)

@@ -128,11 +128,12 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     common = ["model=lapred", "seed=1", "model.max_epochs=3", *FAST[:-1]]
     clean = run_cli("train.py", f"paths.root={tmp_path / 'clean'}", *common)
     assert clean.returncode == 0, clean.stderr[-2000:]
-    kill = "extra_callbacks=[{_target_: tests.helpers.KillMidEpoch, epoch: 1, batch: 1}]"
+    kill = "extra_callbacks=[{_target_: tests.helpers.KillMidEpoch, epoch: 2, batch: 1}]"
     killed = run_cli("train.py", f"paths.root={tmp_path / 'killed'}", *common, kill)
     assert killed.returncode != 0
     member = tmp_path / "killed" / "members" / "lapred" / "deterministic" / "seed=1"
-    assert (member / "checkpoints" / "last.ckpt").exists()
+    last = torch.load(member / "checkpoints" / "last.ckpt", weights_only=True, map_location="cpu")
+    assert last["epoch"] == 1  # the last finished epoch, whether or not it was the best
     assert not (member / "member.yaml").exists()  # not mistaken for complete
     resumed = run_cli("train.py", f"paths.root={tmp_path / 'killed'}", *common)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
