@@ -94,8 +94,13 @@ def run_benchmark(
     loop_agents: int = 200,
     seed: int = 0,
     log=print,
+    threads: int | None = None,
 ) -> dict:
-    """Run every sampler once per repeat on the same synthetic set; return a results dict."""
+    """Run every sampler once per repeat on the same synthetic set; return a results dict.
+    `threads` sets torch's CPU threads first (on a shared machine 1 thread times the work,
+    2 threads mostly time the waiting)."""
+    if threads:
+        torch.set_num_threads(threads)
     if proposals % MODES_PER_MEMBER:
         raise ValueError(f"--proposals must be a multiple of {MODES_PER_MEMBER} (members x modes)")
     traj, weight = synthetic_proposals(

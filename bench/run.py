@@ -135,6 +135,7 @@ def collect(root: Path, repeats: int, sampler_repeats: int, quick: bool) -> dict
         k=10,
         repeats=1 if quick else sampler_repeats,
         loop_agents=20 if quick else 100,
+        threads=1,
     )
     members = root / "members" / "pgp" / "deterministic" / "seed=3" / "member.yaml"
     if members.exists():
@@ -207,8 +208,11 @@ def render(results: dict) -> str:
         "",
         f"- per-agent loop / batched paper mode: {summary['loop_over_batched_paper']:.1f}x CPU "
         f"({summary['loop_over_batched_paper_wall']:.1f}x wall); target >= 50x",
+        f"  (with the kernel's one-off build: {summary['loop_over_batched_paper_with_build']:.1f}x; "
+        f"eager torch paper mode: {summary['loop_over_batched_paper_eager']:.1f}x)",
         f"- batched paper mode / default mode: {summary['paper_over_default']:.1f}x CPU "
-        f"({summary['paper_over_default_wall']:.1f}x wall); target >= 10x",
+        f"({summary['paper_over_default_wall']:.1f}x wall); target >= 10x "
+        f"(eager torch paper mode / default mode: {summary['paper_eager_over_default']:.1f}x)",
         f"- default risk - paper risk: {summary['default_risk_minus_paper_risk']:+.4f} "
         f"(default <= paper on {100 * summary['fraction_agents_default_le_paper']:.1f}% of agents)",
         f"- peak RSS of the step: {s['_process']['peak_rss_mib']:.0f} MiB",

@@ -1,5 +1,5 @@
 name: laformer       # used in member paths
-max_epochs: 10       # training length for the demo world on CPU
+max_epochs: 8        # training length for the demo world on CPU
 module:
   _target_: models.laformer.LAformerMember
   num_modes: 10

@@ -1,5 +1,5 @@
 name: lapred         # used in member paths
-max_epochs: 14       # training length for the demo world on CPU
+max_epochs: 12       # training length for the demo world on CPU
 module:
   _target_: models.lapred.LaPredMember
   num_modes: 10
