@@ -70,6 +70,7 @@ class LaPredMember(MemberModule):
         offlane_margin: float = 1.0,
         lane_tolerance: float = 1.0,
         nms_distance: float = 1.0,
+        shortlist: int = 30,
     ):
         super().__init__(num_modes=num_modes, lr=lr, weight_decay=weight_decay, dropout=dropout)
         self.hidden = hidden
@@ -78,6 +79,7 @@ class LaPredMember(MemberModule):
         self.offlane_margin = offlane_margin
         self.lane_tolerance = lane_tolerance
         self.nms = nms_distance
+        self.shortlist = max(shortlist, num_modes)
         self.target_enc = ConvLSTMEncoder(6, hidden)
         # Lane points: (x, y, dx, dy); strided conv halves the 50-point sequence.
         self.lane_enc = ConvLSTMEncoder(4, hidden, stride=lane_stride)
@@ -150,8 +152,13 @@ class LaPredMember(MemberModule):
         if not batch.cand_mask.any(1).all():  # no candidate: the straight-ahead heads
             none = ~batch.cand_mask.any(1)
             joint[none, 0] = F.log_softmax(head_logits[none, 0], -1)
-        flat = pair_traj.flatten(1, 2)
-        pick, prob = select_diverse(flat.detach(), joint.flatten(1), self.num_modes, self.nms)
+        # Suppression among the most probable pairs only: its pairwise distance table is
+        # quadratic in the pairs and dominated the training step over all C x J of them.
+        short = joint.flatten(1).topk(min(self.shortlist, C * J), dim=1)
+        flat = pair_traj.flatten(1, 2).gather(
+            1, short.indices.view(B, -1, 1, 1).expand(-1, -1, T, 2)
+        )
+        pick, prob = select_diverse(flat.detach(), short.values, self.num_modes, self.nms)
         traj = flat.gather(1, pick.view(B, -1, 1, 1).expand(-1, -1, T, 2))
         return LaPredOutput(
             traj=traj,

@@ -15,3 +15,4 @@ module:
   offlane_margin: 1.0  # metres from the lane before the hinge bites
   lane_tolerance: 1.0  # m: every candidate the ground truth stays this close to is a right lane
   nms_distance: 0.5    # m: output modes closer than this (max pointwise) are merged
+  shortlist: 30        # the most probable (lane, head) pairs that the suppression chooses among
