@@ -22,6 +22,7 @@ from torch import nn
 from models.layers import MLP
 
 STEP_SECONDS = 0.5
+MIN_MASS = 1e-4  # probability floor of a selected mode (select_diverse)
 _EPS = 1e-6
 
 
@@ -225,7 +226,7 @@ def select_diverse(
     log-probabilities [B, Q]: repeatedly keep the most probable remaining one and fold the
     mass of every remaining one within `min_distance` (max pointwise, metres) into it.
     Returns (indices [B, count], probabilities [B, count]); when fewer than `count`
-    survive, the rest are the most probable suppressed ones, with zero mass.
+    survive, the rest are the most probable suppressed ones, with the floor mass MIN_MASS.
     Two modes closer than a miss-rate radius cover the same futures, so spending two of
     the top five on them wastes one."""
     B, Q = log_prob.shape
@@ -253,7 +254,9 @@ def select_diverse(
     empty = picks < 0
     order = empty.long().cumsum(1) - 1  # k-th empty slot takes the k-th best leftover
     picks = torch.where(empty, fill.gather(1, order.clamp(min=0)), picks)
-    return picks, masses / masses.sum(-1, keepdim=True).clamp_min(1e-12)
+    # A floor keeps every returned mode a proposal: ensembles read zero weight as padding.
+    masses = masses.clamp_min(MIN_MASS)
+    return picks, masses / masses.sum(-1, keepdim=True)
 
 
 def leader_along(

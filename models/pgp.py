@@ -46,6 +46,7 @@ from models.layers import (
 )
 from models.paths import (
     CUE_FEATURES,
+    MIN_MASS,
     MOTION_FEATURES,
     ProfileHead,
     arclength,
@@ -444,7 +445,9 @@ class PGPMember(MemberModule):
             size = self._folded_sizes(size, centres, kept)
         order = size.argsort(dim=1, descending=True, stable=True)
         modes = modes.gather(1, order.unsqueeze(-1).expand(-1, -1, modes.shape[-1]))
-        prob = size.gather(1, order).to(samples.dtype) / S
+        # Cluster sizes; a floor keeps an emptied cluster's mode a proposal (zero = padding).
+        prob = (size.gather(1, order).to(samples.dtype) / S).clamp_min(MIN_MASS)
+        prob = prob / prob.sum(1, keepdim=True)
         teacher, teacher_prior = None, None
         if self.training and self.w_teacher > 0:
             teacher, teacher_prior = self._teacher_forced(batch, nodes, target)

@@ -64,7 +64,7 @@ def test_forward_shapes_and_probabilities(name):
     out = model(batch)
     assert out.traj.shape == (5, 10, FUTURE_STEPS, 2)
     assert out.prob.shape == (5, 10)
-    assert (out.prob >= 0).all()
+    assert (out.prob > 0).all()  # every mode is a proposal: zero weight means padding
     torch.testing.assert_close(out.prob.sum(1), torch.ones(5))
     assert torch.isfinite(out.traj).all()
 

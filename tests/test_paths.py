@@ -102,8 +102,9 @@ def test_select_diverse_folds_near_duplicates_into_one_mode():
     log_prob = torch.log(torch.tensor([0.4, 0.3, 0.2, 0.1]))
     pick, prob = select_diverse(traj.unsqueeze(0), log_prob.unsqueeze(0), 3, min_distance=1.0)
     assert pick[0, :2].tolist() == [0, 2]
-    torch.testing.assert_close(prob[0], torch.tensor([0.8, 0.2, 0.0]))
-    assert pick[0, 2].item() in (1, 3)  # an empty slot takes the best leftover, zero mass
+    torch.testing.assert_close(prob[0], torch.tensor([0.8, 0.2, 0.0]), atol=1e-3, rtol=0)
+    assert pick[0, 2].item() in (1, 3)  # an empty slot takes the best leftover ...
+    assert 0 < prob[0, 2] < 1e-3  # ... with a floor mass: still a proposal, not padding
 
 
 def test_path_cues_and_recent_motion_shapes():
