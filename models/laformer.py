@@ -43,10 +43,10 @@ from models.paths import (
     arclength,
     decode_along,
     inverse_softplus,
-    lanes_followed,
     path_cues,
     project,
     recent_motion,
+    right_lanes,
     select_diverse,
     straight_path,
 )
@@ -441,15 +441,7 @@ class LAformerMember(MemberModule):
         rows = torch.arange(B, device=out.pair_loc.device)
         # Right routes: the ones the ground truth follows (the labelled one always counts);
         # where none is right every usable route may win.
-        label = batch.cand_label.clamp(0, C - 1)
-        labelled = (batch.cand_label >= 0) & (batch.cand_label < C) & batch.cand_mask[rows, label]
-        rows_b, rows_c = batch.cand_mask.nonzero(as_tuple=True)
-        followed = lanes_followed(
-            out.paths[rows_b, rows_c].unsqueeze(1), batch.gt[rows_b], self.lane_tolerance
-        )
-        right = torch.zeros_like(batch.cand_mask)
-        right[rows_b, rows_c] = followed[:, 0]
-        right[rows[labelled], label[labelled]] = True
+        right = right_lanes(batch, out.paths, self.lane_tolerance)
         has_right = right.any(1)
         allowed = torch.where(has_right[:, None], right, out.usable)
 

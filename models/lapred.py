@@ -33,10 +33,10 @@ from models.paths import (
     MOTION_FEATURES,
     ProfileHead,
     decode_along,
-    lanes_followed,
     path_cues,
     project,
     recent_motion,
+    right_lanes,
     select_diverse,
     straight_path,
 )
@@ -174,10 +174,7 @@ class LaPredMember(MemberModule):
         B, C, J, T, _ = out.pair_traj.shape
         rows = torch.arange(B, device=out.pair_traj.device)
         # Right lanes: the ones the ground truth follows (the labelled one always counts).
-        label = batch.cand_label.clamp(0, C - 1)
-        labelled = (batch.cand_label >= 0) & (batch.cand_label < C) & batch.cand_mask[rows, label]
-        right = lanes_followed(out.paths, batch.gt, self.lane_tolerance) & batch.cand_mask
-        right[rows[labelled], label[labelled]] = True
+        right = right_lanes(batch, out.paths, self.lane_tolerance)
         has_lane = right.any(1)
         # Winner takes all among the heads of the right lanes (of the straight-ahead heads
         # for a sample without one).

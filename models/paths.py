@@ -302,3 +302,19 @@ def decode_along_shared(
     offset = lateral.reshape(-1, steps) + d0[which] * fade
     normal = torch.stack([-tan[..., 1], tan[..., 0]], dim=-1)
     return (xy + normal * offset.unsqueeze(-1)).view(*shape, 2)
+
+
+def right_lanes(batch, paths: torch.Tensor, tolerance: float) -> torch.Tensor:
+    """[B, C] bool: the valid candidates (paths [B, C, P, 2]) that the ground truth follows
+    within `tolerance` metres (lanes_followed), and the labelled candidate always."""
+    B, C = batch.cand_mask.shape
+    rows = torch.arange(B, device=paths.device)
+    label = batch.cand_label.clamp(0, C - 1)
+    labelled = (batch.cand_label >= 0) & (batch.cand_label < C) & batch.cand_mask[rows, label]
+    rows_b, rows_c = batch.cand_mask.nonzero(as_tuple=True)  # only valid ones are measured
+    right = torch.zeros_like(batch.cand_mask)
+    right[rows_b, rows_c] = lanes_followed(
+        paths[rows_b, rows_c].unsqueeze(1), batch.gt[rows_b], tolerance
+    )[:, 0]
+    right[rows[labelled], label[labelled]] = True
+    return right
