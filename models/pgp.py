@@ -162,7 +162,7 @@ class PGPMember(MemberModule):
         weight_decay: float = 0.0,
         dropout: float = 0.0,
         gat_layers: int = 2,
-        latent_dim: int = 5,
+        latent_dim: int = 32,
         max_traversal: int = 8,
         traversals_train: int = 48,
         traversals_eval: int = 200,

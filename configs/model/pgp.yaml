@@ -7,7 +7,8 @@ module:
   lr: 3.0e-3
   weight_decay: 0.0
   gat_layers: 2          # graph attention layers over successor + proximal edges
-  latent_dim: 5          # size of z (a Gaussian draw or a learned code)
+  latent_dim: 32         # size of z (a Gaussian draw or a learned code): wide enough to steer the
+                         # decoder against its ~100 other inputs (5: MR_5 0.627, 32: 0.570)
   latent: categorical    # z: one of latent_modes learned codes drawn from a learned prior
                          # given the traversal (sharp, ranked speed modes); or gaussian N(0, I)
   latent_modes: 6
