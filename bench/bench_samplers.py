@@ -10,10 +10,11 @@ in a Python loop is timed on a subset (--loop-agents) and extrapolated linearly 
 agents (the loop's cost per agent does not depend on the number of agents). Risk is
 E_q[minADE_k] (sampling.expected_risk), averaged over agents.
 
-Paper mode runs as configured by default (kernel="native": the fused C kernel of
-sampling/adam_kernel.py) and, for comparison, on the eager torch path. The kernel's one-off
-build (a C compiler run, once per process) is timed separately and reported, with the
-loop / paper-mode ratio also given with the build time added to paper mode's.
+Paper mode and default mode run as configured by default (kernel="native": the fused C
+kernels of sampling/adam_kernel.py and sampling/kmedian_kernel.py) and, for comparison, on
+the eager torch path. Each kernel's one-off build (a C compiler run, once per process) is
+timed separately and reported, with the loop / paper-mode and paper / default ratios also
+given with the build time added to the faster side.
 """
 
 from __future__ import annotations
@@ -32,17 +33,20 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sampling import adam_kernel, expected_risk, get_sampler  # noqa: E402
+from sampling import adam_kernel, expected_risk, get_sampler, kmedian_kernel  # noqa: E402
 from sampling.paper import paper_loop, random_init  # noqa: E402
 from sampling.synthetic import synthetic_proposals  # noqa: E402
 
 MODES_PER_MEMBER = 10
 PAPER = "MBRM paper mode (batched)"
 PAPER_EAGER = "MBRM paper mode (batched, eager torch)"
+DEFAULT = "MBRM default (ours)"
+DEFAULT_EAGER = "MBRM default (ours, eager torch)"
 
 # (row label, sampler name, options)
 SAMPLERS = [
-    ("MBRM default (ours)", "mbrm", {}),
+    (DEFAULT, "mbrm", {}),
+    (DEFAULT_EAGER, "mbrm", {"kernel": "eager"}),
     ("MBRM default, 3 restarts, tol 1e-4", "mbrm", {"restarts": 3, "tol": 1e-4}),
     (PAPER, "mbrm", {"mode": "paper"}),
     (PAPER_EAGER, "mbrm", {"mode": "paper", "kernel": "eager"}),
@@ -68,16 +72,16 @@ def _time(fn, repeats: int):
     return statistics.median(walls), statistics.median(cpus), out
 
 
-def time_kernel_build() -> dict:
-    """A fresh build of paper mode's C kernel: wall seconds and CPU seconds (this process
-    plus the compiler's child processes)."""
+def time_kernel_build(kernel=adam_kernel) -> dict:
+    """A fresh build of a C kernel module (paper mode's by default, or kmedian_kernel):
+    wall seconds and CPU seconds (this process plus the compiler's child processes)."""
 
     def cpu() -> float:
         child = resource.getrusage(resource.RUSAGE_CHILDREN)
         return time.process_time() + child.ru_utime + child.ru_stime
 
     wall, start = time.perf_counter(), cpu()
-    built = adam_kernel.build(rebuild=True)
+    built = kernel.build(rebuild=True)
     return {
         "available": built.lib is not None,
         "wall_seconds": time.perf_counter() - wall,
@@ -106,11 +110,14 @@ def run_benchmark(
     traj, weight = synthetic_proposals(
         agents, proposals // MODES_PER_MEMBER, MODES_PER_MEMBER, seed=seed
     )
-    build = time_kernel_build()
-    log(
-        f"native kernel build: wall {build['wall_seconds']:.2f} s cpu {build['cpu_seconds']:.2f} s"
-        + ("" if build["available"] else f" (unavailable: {build['error']})")
-    )
+    build = time_kernel_build(adam_kernel)
+    default_build = time_kernel_build(kmedian_kernel)
+    for name, b in (("paper", build), ("default", default_build)):
+        log(
+            f"{name} native kernel build: wall {b['wall_seconds']:.2f} s "
+            f"cpu {b['cpu_seconds']:.2f} s"
+            + ("" if b["available"] else f" (unavailable: {b['error']})")
+        )
     rows, risks = [], {}
     for label, name, options in SAMPLERS:
         sampler = get_sampler(name, seed=seed, **options)
@@ -141,27 +148,32 @@ def run_benchmark(
     )
     loop_risk = expected_risk(loop_traj, traj[:n], weight[:n])
     scale = agents / n
-    rows.insert(
-        2,
-        {
-            "method": f"Paper Alg. 1, per-agent loop (timed on {n} agents, x{scale:.1f})",
-            "sampler": "paper_loop",
-            "options": {},
-            "wall_seconds": wall * scale,
-            "cpu_seconds": cpu * scale,
-            "mean_risk": float(loop_risk.mean()),
-            "timed_agents": n,
-        },
-    )
+    loop = {
+        "method": f"Paper Alg. 1, per-agent loop (timed on {n} agents, x{scale:.1f})",
+        "sampler": "paper_loop",
+        "options": {},
+        "wall_seconds": wall * scale,
+        "cpu_seconds": cpu * scale,
+        "mean_risk": float(loop_risk.mean()),
+        "timed_agents": n,
+    }
+    rows.insert(next(i for i, r in enumerate(rows) if r["method"] == PAPER), loop)
     log(f"paper loop ({n} agents): wall {wall:.2f} s cpu {cpu:.2f} s -> x{scale:.1f} extrapolated")
 
     by = {r["method"]: r for r in rows}
-    loop, paper, eager = by[rows[2]["method"]], by[PAPER], by[PAPER_EAGER]
-    ours = by["MBRM default (ours)"]
-    paper_risk, our_risk = risks[PAPER], risks["MBRM default (ours)"]
+    paper, eager = by[PAPER], by[PAPER_EAGER]
+    ours, ours_eager = by[DEFAULT], by[DEFAULT_EAGER]
+    paper_risk, our_risk = risks[PAPER], risks[DEFAULT]
     summary = {
         "loop_over_batched_paper": loop["cpu_seconds"] / paper["cpu_seconds"],
         "paper_over_default": paper["cpu_seconds"] / ours["cpu_seconds"],
+        "paper_over_default_eager": paper["cpu_seconds"] / ours_eager["cpu_seconds"],
+        "paper_over_default_with_build": paper["cpu_seconds"]
+        / (ours["cpu_seconds"] + default_build["cpu_seconds"]),
+        "default_eager_over_default": ours_eager["cpu_seconds"] / ours["cpu_seconds"],
+        "default_eager_risk_minus_default_risk": float(
+            risks[DEFAULT_EAGER].mean() - our_risk.mean()
+        ),
         "loop_over_batched_paper_wall": loop["wall_seconds"] / paper["wall_seconds"],
         "paper_over_default_wall": paper["wall_seconds"] / ours["wall_seconds"],
         "loop_over_batched_paper_with_build": loop["cpu_seconds"]
@@ -169,6 +181,7 @@ def run_benchmark(
         "loop_over_batched_paper_eager": loop["cpu_seconds"] / eager["cpu_seconds"],
         "paper_eager_over_paper": eager["cpu_seconds"] / paper["cpu_seconds"],
         "paper_eager_over_default": eager["cpu_seconds"] / ours["cpu_seconds"],
+        "paper_eager_over_default_eager": eager["cpu_seconds"] / ours_eager["cpu_seconds"],
         "paper_eager_risk_minus_paper_risk": float(risks[PAPER_EAGER].mean() - paper_risk.mean()),
         "default_risk_minus_paper_risk": float(our_risk.mean() - paper_risk.mean()),
         "fraction_agents_default_le_paper": float((our_risk <= paper_risk + 1e-6).float().mean()),
@@ -189,6 +202,7 @@ def run_benchmark(
             "torch": torch.__version__,
         },
         "kernel_build": build,
+        "default_kernel_build": default_build,
         "rows": rows,
         "summary": summary,
     }
@@ -245,6 +259,7 @@ def evaluate_markdown(rows: list[dict], agents: int, ks=(1, 5, 10)) -> str:
 
 def markdown(result: dict) -> str:
     cfg, s, build = result["config"], result["summary"], result["kernel_build"]
+    default_build = result["default_kernel_build"]
     lines = [
         f"Samplers, {cfg['agents']} agents x {cfg['proposals']} proposals, k={cfg['k']}, T={cfg['T']}, "
         f"{cfg['torch_threads']} torch thread(s), median of {cfg['repeats']} repeat(s); "
@@ -269,8 +284,16 @@ def markdown(result: dict) -> str:
         f"{s['loop_over_batched_paper_eager']:.1f}x CPU time (native kernel "
         f"{s['paper_eager_over_paper']:.1f}x faster than eager; risk eager - native "
         f"{s['paper_eager_risk_minus_paper_risk']:+.4f})",
-        f"- batched paper mode / default mode: {s['paper_over_default']:.1f}x CPU time "
-        f"({s['paper_over_default_wall']:.1f}x wall); eager paper mode / default mode: "
+        f"- batched paper mode (native) / default mode (native): {s['paper_over_default']:.1f}x "
+        f"CPU time ({s['paper_over_default_wall']:.1f}x wall); "
+        f"{s['paper_over_default_with_build']:.1f}x CPU with the default kernel's build added "
+        f"({default_build['cpu_seconds']:.2f} s CPU, {default_build['wall_seconds']:.2f} s wall"
+        + ("" if default_build["available"] else f"; unavailable: {default_build['error']}")
+        + ")",
+        f"- batched paper mode (native) / default mode (eager torch): "
+        f"{s['paper_over_default_eager']:.1f}x CPU time (default kernel "
+        f"{s['default_eager_over_default']:.1f}x faster than eager; risk eager - native "
+        f"{s['default_eager_risk_minus_default_risk']:+.4f}); eager paper mode / default mode: "
         f"{s['paper_eager_over_default']:.1f}x CPU time",
         f"- default risk - paper risk: {s['default_risk_minus_paper_risk']:+.4f} "
         f"(default <= paper on {100 * s['fraction_agents_default_le_paper']:.1f}% of agents)",

@@ -212,7 +212,15 @@ def render(results: dict) -> str:
         f"eager torch paper mode: {summary['loop_over_batched_paper_eager']:.1f}x)",
         f"- batched paper mode / default mode: {summary['paper_over_default']:.1f}x CPU "
         f"({summary['paper_over_default_wall']:.1f}x wall); target >= 10x "
-        f"(eager torch paper mode / default mode: {summary['paper_eager_over_default']:.1f}x)",
+        f"(with the default kernel's one-off build: {summary['paper_over_default_with_build']:.1f}x;"
+        f" over eager torch default mode: {summary['paper_over_default_eager']:.1f}x;"
+        f" eager torch paper / eager torch default: "
+        f"{summary['paper_eager_over_default_eager']:.1f}x)",
+        f"- default mode's kernel over its eager torch path: "
+        f"{summary['default_eager_over_default']:.1f}x CPU at a risk difference of "
+        f"{summary['default_eager_risk_minus_default_risk']:+.1e}; kernel builds: paper "
+        f"{s['kernel_build']['wall_seconds']:.2f} s, default "
+        f"{s['default_kernel_build']['wall_seconds']:.2f} s wall (once per process)",
         f"- default risk - paper risk: {summary['default_risk_minus_paper_risk']:+.4f} "
         f"(default <= paper on {100 * summary['fraction_agents_default_le_paper']:.1f}% of agents)",
         f"- peak RSS of the step: {s['_process']['peak_rss_mib']:.0f} MiB",

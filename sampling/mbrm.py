@@ -12,7 +12,12 @@
   improvement is below `tol` (at most `max_iter` rounds); per agent the best is kept.
   For risks other than plain ADE, the k-median solution (scored under the true risk) starts
   a short Adam polish on the true risk, keeping the best iterate. An optional Adam polish
-  applies to ADE as well (polish_steps > 0).
+  applies to ADE as well (polish_steps > 0). kernel="native" (default) runs the plain ADE
+  case with up to 3 restarts and no polish (ordered levels included) on CPU float tensors
+  with one fused C kernel call per restart (sampling/kmedian_kernel.py: the same greedy
+  start, Lloyd/Weiszfeld rounds and stopping rule, and the cell masses of the result, so no
+  separate probability pass); anything else (random restarts, other risks, a polish, GPU), a
+  failed build (one warning line) or kernel="eager" takes the torch path.
 - ordered: prefix levels {1: w1, 5: w5, 10: w10} (ordered=True means weight 1 each): the
   risk becomes sum_i w_i R(first L_i), optimised jointly (greedy nested initialisation, then
   Lloyd/Weiszfeld with per-level assignments). The optimised order is kept; the sorted cell
@@ -29,7 +34,8 @@ from dataclasses import dataclass
 
 import torch
 
-from sampling.adam import KERNELS, adam_refine, risk_of
+from sampling import kmedian_kernel
+from sampling.adam import BOUND_SLACK, KERNELS, adam_refine, risk_of
 from sampling.baselines import cpu_generator
 from sampling.cells import finalise, gather_traj
 from sampling.kmedian import initial_indices, lloyd_weiszfeld
@@ -46,11 +52,13 @@ SOLVER_CHUNK_ELEMENTS = 1 << 21  # ~145 agents: Lloyd's passes stay near the L2 
 @dataclass
 class Solution:
     """Raw solver output before probabilities: centres [A,k,T,2], their risk and the
-    risk of the best initialisation [A] (risk >= init_risk never happens)."""
+    risk of the best initialisation [A] (risk > init_risk never happens); masses [A,k]: the
+    cell masses of the centres when the solver computed them exactly (else None)."""
 
     centres: torch.Tensor
     risk: torch.Tensor
     init_risk: torch.Tensor
+    masses: torch.Tensor | None = None
 
 
 class MBRM:
@@ -108,6 +116,10 @@ class MBRM:
     def __call__(self, traj: torch.Tensor, weight: torch.Tensor, k: int) -> Selection:
         traj, weight = check_inputs(traj, weight, k)
         solution = self.solve(traj, weight, k, checked=True)
+        if solution.masses is not None:
+            return _selection_from_masses(
+                solution.centres, solution.masses, keep_order=self.ordered is not None
+            )
         return finalise(
             solution.centres, traj, weight, self._distance, keep_order=self.ordered is not None
         )
@@ -136,8 +148,24 @@ class MBRM:
                 return Solution(centres, risk, init_risk)
             return self._solve_default(traj, weight, k, levels)
 
+    def _default_kernel(self, traj, levels):
+        """The fused k-median kernel's library when kernel="native" and it applies (plain ADE,
+        deterministic restarts (at most 3), no polish, CPU float tensors) and builds; else
+        None (torch path)."""
+        if self.kernel != "native" or not self.risk.is_ade:
+            return None
+        if self.restarts > len(INIT_SEQUENCE) or self.polish_steps > 0:
+            return None
+        if not kmedian_kernel.supported(traj, levels, self.greedy_time_stride):
+            return None
+        return kmedian_kernel.build(dtype=traj.dtype).lib
+
     def _solve_default(self, traj, weight, k, levels) -> Solution:
-        """Chunked over agents so that the [chunk, S, k, T] distance tables stay bounded."""
+        """The fused kernel where it applies; else the torch path, chunked over agents so that
+        the [chunk, S, k, T] distance tables stay bounded."""
+        lib = self._default_kernel(traj, levels)
+        if lib is not None:
+            return self._solve_default_native(lib, traj, weight, k, levels)
         per_agent = traj.shape[1] * k * traj.shape[2]
         parts = [
             self._solve_default_chunk(traj[sl], weight[sl], k, levels, sl.start)
@@ -146,6 +174,48 @@ class MBRM:
         return Solution(
             *(torch.cat([getattr(p, f) for p in parts]) for f in ("centres", "risk", "init_risk"))
         )
+
+    def _solve_default_native(self, lib, traj, weight, k, levels) -> Solution:
+        """Each restart refined by the fused kernel (greedy runs inside it; NMS and farthest
+        point starts come from kmedian.initial_indices); per agent the best is kept."""
+        best = None
+        for name in INIT_SEQUENCE[: self.restarts]:
+            start = None
+            if name != "greedy":
+                per_agent = traj.shape[1] * k * traj.shape[2]
+                index = torch.cat(
+                    [
+                        initial_indices(name, traj[sl], weight[sl], k, self.nms_threshold, None)
+                        for sl in agent_chunks(traj.shape[0], per_agent, SOLVER_CHUNK_ELEMENTS)
+                    ]
+                )
+                start = gather_traj(traj, index)
+            out = kmedian_kernel.kmedian_ade(
+                lib,
+                traj,
+                weight,
+                k,
+                levels,
+                self.max_iter,
+                self.tol,
+                self.weiszfeld_iters,
+                self.greedy_time_stride,
+                BOUND_SLACK,
+                start=start,
+            )
+            if best is None:
+                best = Solution(out.centres, out.risk, out.init_risk, out.masses)
+                continue
+            better = out.risk < best.risk  # ties keep the earlier restart, as the torch path
+            best = Solution(
+                torch.where(better[:, None, None, None], out.centres, best.centres),
+                torch.minimum(best.risk, out.risk),
+                torch.minimum(best.init_risk, out.init_risk),
+                None
+                if out.masses is None
+                else torch.where(better[:, None], out.masses, best.masses),
+            )
+        return best
 
     def _solve_default_chunk(self, traj, weight, k, levels, offset: int) -> Solution:
         ade_levels = levels
@@ -189,3 +259,12 @@ class MBRM:
                 kernel=self.kernel,
             )
         return Solution(best_c, best_r, init_r)
+
+
+def _selection_from_masses(centres, masses, keep_order: bool) -> Selection:
+    """cells.finalise for cell masses the solver already has: the same sort and scaling."""
+    prob, order = masses.sort(dim=-1, descending=True, stable=True)
+    if not keep_order:
+        centres = centres.gather(1, order[:, :, None, None].expand_as(centres))
+    prob = prob / prob.sum(-1, keepdim=True).clamp_min(torch.finfo(prob.dtype).tiny)
+    return Selection(traj=centres, prob=prob)

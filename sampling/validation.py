@@ -43,8 +43,13 @@ def check_inputs(
     if (weight < 0).any():
         raise SamplingError(f"weight has a negative value for agent {_first_bad(weight < 0)}")
     valid = weight > 0
-    finite = torch.isfinite(traj).flatten(2).all(-1)
-    bad = valid & ~finite
+    # A proposal's sum is finite when all its values are (one pass, ~10x cheaper than
+    # isfinite over every value); the rare non-finite sums (also a huge finite proposal
+    # overflowing) are re-checked value by value.
+    suspect = ~torch.isfinite(traj.flatten(2).sum(-1))
+    bad = valid & suspect
+    if bad.any():
+        bad = bad & ~torch.isfinite(traj).flatten(2).all(-1)
     if bad.any():
         a, s = (int(v) for v in bad.nonzero()[0])
         raise SamplingError(
@@ -65,7 +70,8 @@ def check_inputs(
             f"weights of agent {a} sum to {float(weight[a].sum()):.6f}, not 1; "
             "normalise each agent's weights (w / (M * P) summed over members)"
         )
-    traj = torch.where(
-        valid[:, :, None, None], traj, torch.zeros((), dtype=traj.dtype, device=traj.device)
-    )
+    if not valid.all():
+        traj = torch.where(
+            valid[:, :, None, None], traj, torch.zeros((), dtype=traj.dtype, device=traj.device)
+        )
     return traj, weight
