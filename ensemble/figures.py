@@ -118,11 +118,17 @@ def figure1(path: Path, pooled, selections: dict, scorer, options) -> None:
                 for m in methods
             ),
         ]
-        # One view for the row: everything drawn, plus a margin (capped at ``radius``).
-        points = np.concatenate([p.reshape(-1, 2) for _, p, _ in panels] + [gt[i], start[None]])
+        # One view for the row: the history's end, the ground truth and the compared k-sets,
+        # plus a margin (pooled proposals beyond it are context and may be clipped). Wider
+        # than 2 * radius, the view shrinks to the start and the ground truth, always whole.
+        points = np.concatenate([p.reshape(-1, 2) for _, p, _ in panels[1:]] + [gt[i], start[None]])
         low, high = points.min(axis=0), points.max(axis=0)
+        half = float((high - low).max()) / 2 + 5.0
+        if half > margin:
+            truth = np.concatenate([gt[i], start[None]])
+            low, high = truth.min(axis=0), truth.max(axis=0)
+            half = max(margin, float((high - low).max()) / 2 + 5.0)
         centre = (low + high) / 2
-        half = min(float((high - low).max()) / 2 + 5.0, margin)
         for ax, (title, paths, probs) in zip(axes[row], panels):
             draw_map(ax, scorer.targets.dataroot, scorer.targets.map_name[i], centre, half)
             alphas = np.clip(0.15 + 0.85 * probs / max(float(probs.max()), 1e-12), 0.0, 1.0)
