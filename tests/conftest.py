@@ -33,3 +33,15 @@ def tiny_datamodule(tiny_world, tmp_path_factory):
     dm.prepare_data()
     dm.setup()
     return dm
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Small tensors: one thread avoids thread hand-off costs on the shared 2-core box.
+    Modules opt in with `pytestmark = pytest.mark.usefixtures("one_torch_thread")`."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

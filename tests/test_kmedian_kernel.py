@@ -16,12 +16,7 @@ SINGLE = ((6, 1.0),)
 ORDERED = ((1, 1.0), (3, 0.5), (6, 1.0))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -30,13 +30,7 @@ IDS = [n if not o.get("mode") else f"{n}-{o['mode']}" for n, o in ALL]
 PROPOSAL_SAMPLERS = ("uniform", "categorical", "topk", "kmeans", "nms_kmeans")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """Small tensors: one thread avoids thread hand-off costs on the shared 2-core box."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
