@@ -47,14 +47,17 @@ def finalise(
     weight: torch.Tensor,
     distance: Distance = pairwise_ade,
     keep_order: bool = False,
+    masses: torch.Tensor | None = None,
 ) -> Selection:
-    """Build the Selection: probabilities are cell masses, sorted descending.
+    """Build the Selection: probabilities are cell masses [A,k], sorted descending (computed
+    here unless the solver already has them: `masses`).
 
     keep_order=False: trajectories are reordered to follow their masses.
     keep_order=True (ordered selections): the optimised order is kept and the sorted
     masses are handed out along it, so that ranking by prob reproduces that order.
     """
-    masses = cell_masses(selected, traj, weight, distance)
+    if masses is None:
+        masses = cell_masses(selected, traj, weight, distance)
     prob, order = masses.sort(dim=-1, descending=True, stable=True)
     if not keep_order:
         selected = selected.gather(1, order[:, :, None, None].expand_as(selected))

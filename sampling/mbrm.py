@@ -116,12 +116,13 @@ class MBRM:
     def __call__(self, traj: torch.Tensor, weight: torch.Tensor, k: int) -> Selection:
         traj, weight = check_inputs(traj, weight, k)
         solution = self.solve(traj, weight, k, checked=True)
-        if solution.masses is not None:
-            return _selection_from_masses(
-                solution.centres, solution.masses, keep_order=self.ordered is not None
-            )
         return finalise(
-            solution.centres, traj, weight, self._distance, keep_order=self.ordered is not None
+            solution.centres,
+            traj,
+            weight,
+            self._distance,
+            keep_order=self.ordered is not None,
+            masses=solution.masses,
         )
 
     def solve(
@@ -259,12 +260,3 @@ class MBRM:
                 kernel=self.kernel,
             )
         return Solution(best_c, best_r, init_r)
-
-
-def _selection_from_masses(centres, masses, keep_order: bool) -> Selection:
-    """cells.finalise for cell masses the solver already has: the same sort and scaling."""
-    prob, order = masses.sort(dim=-1, descending=True, stable=True)
-    if not keep_order:
-        centres = centres.gather(1, order[:, :, None, None].expand_as(centres))
-    prob = prob / prob.sum(-1, keepdim=True).clamp_min(torch.finfo(prob.dtype).tiny)
-    return Selection(traj=centres, prob=prob)
