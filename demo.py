@@ -1,6 +1,6 @@
 """The main job on the embedded synthetic world (what `make demo` runs).
 
-    python demo.py [--root artifacts] [--seeds 4]
+    python demo.py [--root artifacts] [--seeds 4] [--decoder xy|path]
 
 Generates the demo world, preprocesses it, trains the members of 4x_mixed
 plus one MC-dropout variant per family and the constant-velocity floor,
@@ -16,6 +16,7 @@ import json
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 FAMILIES = "lapred,laformer,pgp"
@@ -78,21 +79,77 @@ def evaluate(
 
 
 def train_sweep(root: Path, tag: str, *overrides: str) -> list[str]:
-    """One `train.py -m` multirun with its own Hydra sweep folder and one loader worker."""
+    """One `train.py -m` multirun with its own Hydra sweep folder. No loader workers: the
+    training process builds each sample once and reuses it for every epoch and member of
+    its multirun (data.dataset), which a worker process would not share."""
     return [
         "train.py",
         "-m",
         *overrides,
         f"paths.root={root}",
-        "data.num_workers=1",
+        "data.num_workers=0",
         f"hydra.sweep.dir={root}/hydra/demo-{tag}",
     ]
+
+
+def run_lanes(title: str, lanes: list[list[list[str]]]) -> float:
+    """Run each lane's commands one after another, the lanes side by side (one torch
+    thread each: two threads in one process thrash on a shared 2-core machine)."""
+    print(f"\n=== {title} ===", flush=True)
+    start = time.perf_counter()
+
+    def run_lane(commands: list[list[str]]) -> int:
+        for args in commands:
+            print(f"$ python {' '.join(args)}", flush=True)
+            code = subprocess.call([sys.executable, *args])
+            if code != 0:
+                return code
+        return 0
+
+    with ThreadPoolExecutor(len(lanes)) as pool:
+        codes = list(pool.map(run_lane, lanes))
+    failed = [code for code in codes if code != 0]
+    if failed:
+        print(f"demo: step '{title}' failed (exit {failed[0]}); see the message above.")
+        sys.exit(failed[0])
+    seconds = time.perf_counter() - start
+    print(f"--- {title}: {seconds:.1f} s", flush=True)
+    return seconds
+
+
+def member_lanes(root: Path, seeds: int, decoder: str) -> list[list[list[str]]]:
+    """The members of 4x_mixed (every family x seeds) and one MC-dropout variant per
+    family, in two lanes of about equal work: a lane is a list of train.py multiruns."""
+    tag = "" if decoder == "xy" else f"-{decoder}"
+    family = [f"model.decoder={decoder}"]
+    halves = [",".join(str(s) for s in range(seeds)[i::2]) for i in range(2)]
+    lanes: list[list[list[str]]] = [[], []]
+    for i, half in enumerate(halves):
+        if half:
+            lanes[i].append(
+                train_sweep(root, f"members{i}{tag}", f"model={FAMILIES}", f"seed={half}", *family)
+            )
+    dropout = ("lapred,laformer", "pgp")
+    for i, models in enumerate(dropout):
+        lanes[i].append(
+            train_sweep(
+                root, f"dropout{i}{tag}", f"model={models}", "variant=dropout", "seed=0", *family
+            )
+        )
+    return lanes
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", default="artifacts", help="where worlds, members and results go")
     parser.add_argument("--seeds", type=int, default=4, help="deep-ensemble members per family")
+    parser.add_argument(
+        "--decoder",
+        choices=("xy", "path"),
+        default="xy",
+        help="members' decoder: each family's own (xy) or the lane-path ablation (path; "
+        "use its own --root, e.g. artifacts-path)",
+    )
     args = parser.parse_args()
     root = Path(args.root)
     world = root / "worlds" / "demo-seed0"
@@ -118,23 +175,9 @@ def main() -> None:
         "Preprocess train, train_val, val", "-m", "data.preprocess", *common
     )
     timings["train cv"] = run("Constant-velocity floor", "train.py", "model=cv", "seed=0", *common)
-    # Two training processes side by side: one torch thread each uses both cores without
-    # the thrashing that two threads in one process suffer on a shared machine.
-    halves = [",".join(str(s) for s in range(args.seeds)[i::2]) for i in range(2)]
-    timings["train members"] = run_parallel(
-        "Train 4x_mixed members",
-        [
-            train_sweep(root, f"members{i}", f"model={FAMILIES}", f"seed={half}")
-            for i, half in enumerate(halves)
-            if half
-        ],
-    )
-    timings["train dropout"] = run_parallel(
-        "Train MC-dropout variants",
-        [
-            train_sweep(root, "dropout0", "model=lapred,laformer", "variant=dropout", "seed=0"),
-            train_sweep(root, "dropout1", "model=pgp", "variant=dropout", "seed=0"),
-        ],
+    timings["train members"] = run_lanes(
+        f"Train 4x_mixed members and MC-dropout variants (decoder={args.decoder})",
+        member_lanes(root, args.seeds, args.decoder),
     )
     timings["members report"] = run(
         "Members: quality and disagreement", "-m", "ensemble.member_report", "--root", str(root)

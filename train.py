@@ -207,16 +207,17 @@ def train_member(cfg: DictConfig) -> Path:
             f"train.py: member {label} is complete at {member_dir}; skipping (force=true retrains)"
         )
         return member_dir
-    if cfg.force and member_dir.exists():
-        shutil.rmtree(member_dir)
-    member_dir.mkdir(parents=True, exist_ok=True)
-
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
     L.seed_everything(cfg.seed, workers=True, verbose=False)
+    # The model first: a bad model option (e.g. model.decoder=nosuch) stops before
+    # anything is written.
+    model = hydra.utils.instantiate(cfg.model.module, dropout=cfg.variant.dropout)
+    if cfg.force and member_dir.exists():
+        shutil.rmtree(member_dir)
+    member_dir.mkdir(parents=True, exist_ok=True)
     datamodule = hydra.utils.instantiate(cfg.data)
     datamodule.prepare_data()
-    model = hydra.utils.instantiate(cfg.model.module, dropout=cfg.variant.dropout)
 
     throughput = Throughput()
     trainer, checkpoint = build_trainer(cfg, member_dir, throughput, model)
@@ -271,7 +272,12 @@ def train_member(cfg: DictConfig) -> Path:
     write_member_file(
         member_dir,
         {
-            "member": {"model": cfg.model.name, "variant": cfg.variant.name, "seed": int(cfg.seed)},
+            "member": {
+                "model": cfg.model.name,
+                "decoder": cfg.model.get("decoder"),
+                "variant": cfg.variant.name,
+                "seed": int(cfg.seed),
+            },
             "git_commit": git_commit(),
             "data_hash": datamodule.cache_hash,
             "checkpoint_sha256": checkpoint_sha,

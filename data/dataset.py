@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import json
+from collections import OrderedDict
 from pathlib import Path
 
 from torch.utils.data import Dataset
@@ -13,6 +15,21 @@ from data.cache import load_maps, load_verified_npz, unpack_record
 from data.errors import DataError
 from data.features import SampleSettings
 from data.scene import record_to_hetero
+
+# Built samples, per process and per cached split (keyed by its folder and shard checksums):
+# building one (lanes into the agent frame, vectors, labels) costs ~3 ms, more than a
+# training step spends on it, and every epoch, and every member of a multirun, asks for
+# the same samples again. A few splits are kept (~50 KB a demo sample).
+_BUILT: OrderedDict[tuple, dict] = OrderedDict()
+_BUILT_SPLITS = 4
+
+
+def _built_samples(key: tuple) -> dict:
+    memo = _BUILT.pop(key, None)
+    _BUILT[key] = {} if memo is None else memo
+    while len(_BUILT) > _BUILT_SPLITS:
+        _BUILT.popitem(last=False)
+    return _BUILT[key]
 
 
 class CachedSplit(Dataset):
@@ -38,6 +55,8 @@ class CachedSplit(Dataset):
             k = len(self.shards)
             self.shards.append(arrays)
             self.index += [(k, i) for i in range(entry["count"])]
+        shas = tuple(entry["sha256"] for entry in self.manifest["shards"])
+        self._built = _built_samples((str(self.split_dir.resolve()), shas))
 
     def __len__(self) -> int:
         return len(self.index)
@@ -47,8 +66,14 @@ class CachedSplit(Dataset):
         return unpack_record(self.shards[k], j)
 
     def __getitem__(self, i: int):
-        rec = self.record(i)
-        return record_to_hetero(rec, self.maps[rec["map_name"]], self.settings)
+        """The sample, built once per process; a shallow copy, so that a flip (which
+        replaces tensors, never writes into them) leaves the memo as it is."""
+        data = self._built.get(i)
+        if data is None:
+            rec = self.record(i)
+            data = record_to_hetero(rec, self.maps[rec["map_name"]], self.settings)
+            self._built[i] = data
+        return copy.copy(data)
 
 
 def collate_scenes(samples) -> SceneBatch:

@@ -30,6 +30,27 @@ LOGGED_METRICS = (
 )
 
 
+# Each family's own decoder (the default) and the lane-path ablation (models/paths.py).
+DECODERS = ("xy", "path")
+
+
+def build_member(family: str, decoder: str, choices: dict, common: dict) -> MemberModule:
+    """The member class of ``family`` for ``decoder`` (choices: decoder -> (class, its
+    options)), built from its options plus ``common`` ones (e.g. dropout from the variant).
+    An unknown decoder is one line naming the valid ones."""
+    if decoder not in choices:
+        raise ModelError(
+            f"model.decoder={decoder!r} is not a decoder of {family}: use one of "
+            f"{', '.join(choices)} (xy: the family's own decoder, path: the lane-path ablation)"
+        )
+    cls, options = choices[decoder]
+    if options is not None and not isinstance(options, dict):
+        from omegaconf import OmegaConf
+
+        options = OmegaConf.to_container(options, resolve=True)
+    return cls(decoder=decoder, **{**(options or {}), **common})
+
+
 @dataclass
 class MemberOutput:
     traj: torch.Tensor  # [B, N, T, 2] agent frame, metres
@@ -51,15 +72,34 @@ class MemberModule(L.LightningModule):
     ):
         super().__init__()
         # Collects the subclass's own constructor arguments too (Lightning walks the
-        # __init__ frames), so each family's options end up in the checkpoint.
+        # __init__ frames), so each family's options end up in the checkpoint; code reads
+        # them back from self.hparams rather than keeping copies.
         self.save_hyperparameters()
-        self.num_modes = num_modes
-        self.lr = lr
-        self.weight_decay = weight_decay
-        self.dropout = dropout
         self.stage_metrics = nn.ModuleDict(
             {stage: self._make_metrics() for stage in ("val", "test")}
         )
+
+    @property
+    def num_modes(self) -> int:
+        return int(self.hparams.num_modes)
+
+    @property
+    def dropout(self) -> float:
+        return float(self.hparams.dropout)
+
+    def check_decoder(self, decoder: str, expected: str) -> None:
+        """A family class implements one decoder; ``build_member`` picks the class."""
+        if decoder != expected:
+            raise ModelError(
+                f"{type(self).__name__} is the decoder={expected!r} member; got "
+                f"decoder={decoder!r} (build it through its family's build(), which picks "
+                f"the class: one of {', '.join(DECODERS)})"
+            )
+
+    @property
+    def validating(self) -> bool:
+        """Inside Lightning's validation loop (not when predicting or testing)."""
+        return self._trainer is not None and bool(self.trainer.validating)
 
     @staticmethod
     def _make_metrics() -> nn.ModuleDict:
@@ -121,12 +161,15 @@ class MemberModule(L.LightningModule):
         return self._shared_step(batch, "test")
 
     def configure_optimizers(self):
-        optimizer = torch.optim.AdamW(self.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+        lr = self.hparams.lr
+        optimizer = torch.optim.AdamW(
+            self.parameters(), lr=lr, weight_decay=self.hparams.weight_decay
+        )
         # Cosine decay over the whole fit; Lightning knows the length once training starts.
         total = self.trainer.estimated_stepping_batches if self._trainer is not None else 1000
         total = max(int(total), 1) if math.isfinite(total) else 1000  # max_epochs=-1: no horizon
         schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
-            optimizer, T_max=total, eta_min=0.05 * self.lr
+            optimizer, T_max=total, eta_min=0.05 * lr
         )
         return {
             "optimizer": optimizer,

@@ -145,24 +145,6 @@ class ModeHeads(nn.Module):
         return torch.einsum("bkh,kho->bko", self.drop(h), self.w2) + self.b2
 
 
-def dense_by_batch(
-    x: torch.Tensor, batch: torch.Tensor, size: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Scatter flattened rows x [N, ...] (sorted or not by ``batch``) into a padded
-    [size, Nmax, ...] tensor and its validity mask [size, Nmax]."""
-    counts = torch.bincount(batch, minlength=size)
-    nmax = max(int(counts.max()) if counts.numel() else 0, 1)
-    order = torch.argsort(batch, stable=True)
-    sorted_batch = batch[order]
-    starts = torch.cumsum(counts, 0) - counts
-    slot = torch.arange(batch.shape[0], device=batch.device) - starts[sorted_batch]
-    out = x.new_zeros((size, nmax, *x.shape[1:]))
-    mask = torch.zeros(size, nmax, dtype=torch.bool, device=x.device)
-    out[sorted_batch, slot] = x[order]
-    mask[sorted_batch, slot] = True
-    return out, mask
-
-
 def ade(traj: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """Mean displacement of each mode: traj [B, N, T, 2], gt [B, T, 2] -> [B, N]."""
     return (traj - gt.unsqueeze(1)).norm(dim=-1).mean(dim=-1)
@@ -189,11 +171,12 @@ def batched_kmeans(
         k = min(k, S)
         batch_idx = torch.arange(B, device=points.device)
         centres = [points[:, 0]]
-        nearest = (points - centres[0].unsqueeze(1)).pow(2).sum(-1)
+        nearest = torch.cdist(points, centres[0].unsqueeze(1)).squeeze(-1)
         for _ in range(1, k):
             far = nearest.argmax(dim=1)
             centres.append(points[batch_idx, far])
-            nearest = torch.minimum(nearest, (points - centres[-1].unsqueeze(1)).pow(2).sum(-1))
+            step = torch.cdist(points, centres[-1].unsqueeze(1)).squeeze(-1)
+            nearest = torch.minimum(nearest, step)
         c = torch.stack(centres, dim=1)  # [B, k, D]
         for _ in range(iters):
             assign = torch.cdist(points, c).argmin(dim=-1)

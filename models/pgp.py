@@ -1,21 +1,21 @@
-"""PGP-style member: a traversal policy over the lane graph and a latent-variable decoder.
+"""PGP-style member (Deo et al., CoRL 2021): graph traversals and a latent-variable xy decoder.
 
 Lane-graph nodes are encoded with GRUs, receive the surrounding agents through
 agent-to-node attention and each other through graph attention over successor and
-proximal edges. A policy scores every node's outgoing edges plus a "stop here" goal
-edge; traversals sampled from the start nodes are pooled by attention into a context
-per traversal. Each traversal is also a path: its nodes' poses in visiting order. The
-latent-variable decoder (context, z, the target's recent motion and cues of that path:
-curves, leader, stop lines, crossings, junctions ahead) outputs a speed profile and
-lateral offsets that are decoded along the traversal's own path (models.paths). z is a
-learned code drawn from a prior given the traversal (``latent=categorical``) or
-N(0, I) (``gaussian``). The decoded samples are clustered with a batched k-means into
-``clusters`` medoids, of which the N proposals are the largest clusters or (``selection
-=coverage``) the greedy choice covering the most samples; probabilities are the sizes of
-the clusters the samples then form around the proposals.
-Training: minADE_k of the proposals, the policy's NLL of the ground-truth traversal, and
-(``w_teacher``) the decoder run along the ground-truth traversal's path, best code (or
-best of a few z), with the prior learning which code wins.
+proximal edges. A discrete policy scores every node's outgoing edges plus a "stop here"
+goal edge; traversals are sampled from the start nodes, and the nodes each visits are
+aggregated by attention (queried by the target, with positional embeddings) into a
+context per traversal. The decoder is PGP's latent-variable model: an MLP regressing
+the xy trajectory (offsets from the current position) from [target, traversal context,
+z], z ~ N(0, I) 5-d, one z per traversal sample. At inference ``samples_eval`` (1000 by
+default) samples are drawn and clustered with k-means into K = 10 modes, the cluster
+means. Probabilities are PGP's ranking (``probabilities=rank``: clusters ranked by
+Ward's merging order, scores 1 / rank) or the cluster sizes (``size``). Training is
+PGP's: minADE_K of the cluster means plus the policy's behaviour-cloning NLL of the
+ground-truth traversal.
+
+The lane-path decoder of earlier versions is the ablation ``decoder=path``
+(models.pgp_path).
 """
 
 from __future__ import annotations
@@ -27,54 +27,35 @@ import torch.nn.functional as F
 from torch import nn
 from torch_geometric.nn import GATConv
 from torch_geometric.utils import softmax as edge_softmax
+from torch_geometric.utils import to_dense_batch
 
 from data.batch import FUTURE_STEPS, SceneBatch
-from models.base import MemberModule, MemberOutput
+from models.base import MemberModule, MemberOutput, build_member
 from models.errors import ModelError
 from models.layers import (
     MLP,
     NEG_INF,
     POSITION_SCALE,
     GRUEncoder,
-    ade,
     batched_kmeans,
     cluster_means,
-    dense_by_batch,
     maybe_dropout,
     scale_motion,
     with_mask_channel,
 )
-from models.paths import (
-    CUE_FEATURES,
-    MIN_MASS,
-    MOTION_FEATURES,
-    ProfileHead,
-    arclength,
-    compact_polyline,
-    decode_along_shared,
-    leader_along,
-    path_cues,
-    project,
-    recent_motion,
-    straight_path,
-)
 
 GOAL = 0  # column of the goal ("stop here") option in the policy table
-# path_cues + how far the traversal's lanes reach + (present, distance) of the first stop
-# line, pedestrian crossing and junction with a choice of successors along it.
-ROUTE_CUES = CUE_FEATURES + 1 + 3 * 2
-REPRESENTATIVES = ("mean", "medoid")
-LATENTS = ("categorical", "gaussian")
+PROBABILITIES = ("rank", "size")
+MIN_MASS = 1e-4  # probability floor: ensembles read zero weight as padding
 
 
 @dataclass
 class PGPOutput(MemberOutput):
     edge_log_prob: torch.Tensor  # [Nl, 1 + max out-degree], column GOAL = stop
     edge_dest: torch.Tensor  # [Nl, 1 + max out-degree] destination node, -1 = none / goal
-    teacher_traj: torch.Tensor | None = None  # [B, draws, T, 2] along the GT traversal (training)
-    teacher_prior: torch.Tensor | None = None  # [B, latent_modes] prior logits there (categorical)
 
 
+# -- graph encoder and policy (also used by the path ablation) ------------------------------
 def lane_features(lanes: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """(x, y, yaw, stop, crossing) -> (x/10, y/10, cos, sin, stop, crossing, valid)."""
     yaw = lanes[..., 2:3]
@@ -98,184 +79,44 @@ def out_edge_table(
     return slot, table
 
 
-def traversal_paths(
-    lanes_xy: torch.Tensor, lanes_mask: torch.Tensor, visited: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Paths of traversals visited [N, L] (node ids, -1 = none) over nodes with poses
-    lanes_xy [Nl, P, 2] (valid where lanes_mask): the visited nodes' poses in order,
-    compacted into one polyline [N, L * P, 2] (models.paths.compact_polyline), and the
-    arclength [N] where its real poses end. A traversal with fewer than two poses gets
-    the straight path along the heading (its end at 0)."""
-    N, L = visited.shape
-    P = lanes_xy.shape[1]
-    if lanes_xy.shape[0] == 0:
-        poses = lanes_xy.new_zeros(N, L, P, 2)
-        mask = torch.zeros(N, L, P, dtype=torch.bool, device=lanes_xy.device)
-    else:
-        poses = lanes_xy[visited.clamp(min=0)]
-        mask = lanes_mask[visited.clamp(min=0)] & (visited >= 0).unsqueeze(-1)
-    mask = mask.flatten(1)
-    path = compact_polyline(poses.flatten(1, 2), mask)
-    count = mask.sum(1)
-    cum, _, _ = arclength(path)
-    end = cum.gather(1, (count - 1).clamp(min=0).unsqueeze(1)).squeeze(1)
-    real = count >= 2
-    path = torch.where(real[:, None, None], path, straight_path(path))
-    return path, torch.where(real, end, torch.zeros_like(end))
+class GraphEncoder(nn.Module):
+    """Target, surrounding agents and lane-graph nodes -> (target [B, D], nodes [Nl, D])."""
 
-
-def traversal_point_features(
-    features: torch.Tensor, lanes_mask: torch.Tensor, visited: torch.Tensor
-) -> torch.Tensor:
-    """Per-pose features [Nl, P, F] of traversals visited [N, L], in the point order of
-    traversal_paths' polylines [N, L * P, F] (valid poses first, zeros after)."""
-    N, L = visited.shape
-    P, nf = features.shape[1:]
-    if features.shape[0] == 0:
-        return features.new_zeros(N, L * P, nf)
-    values = features[visited.clamp(min=0)].flatten(1, 2)
-    mask = (lanes_mask[visited.clamp(min=0)] & (visited >= 0).unsqueeze(-1)).flatten(1)
-    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)
-    values = values.gather(1, order.unsqueeze(-1).expand(-1, -1, nf))
-    return values * mask.gather(1, order).unsqueeze(-1).to(values.dtype)
-
-
-def first_ahead(cum: torch.Tensor, flag: torch.Tensor, s0: torch.Tensor) -> torch.Tensor:
-    """Cue [N, F, 2] per flag: (present, distance / 50 m) of the first flagged point
-    (flag [N, Q, F] bool at arclengths cum [N, Q]) ahead of s0 [N] (within 2 m behind
-    counts: the target is on it)."""
-    ahead = cum - s0.unsqueeze(1)  # [N, Q]
-    hit = flag & (ahead > -2.0).unsqueeze(-1)
-    dist = torch.where(hit, ahead.unsqueeze(-1), torch.full_like(hit, 1e4, dtype=cum.dtype))
-    nearest = dist.amin(1)  # [N, F]
-    present = hit.any(1)
-    gap = torch.where(present, (nearest / 50.0).clamp(-0.1, 2.0), torch.zeros_like(nearest))
-    return torch.stack([present.to(cum.dtype), gap], dim=-1)
-
-
-class PGPMember(MemberModule):
-    def __init__(
-        self,
-        num_modes: int = 10,
-        hidden: int = 32,
-        lr: float = 3e-3,
-        weight_decay: float = 0.0,
-        dropout: float = 0.0,
-        gat_layers: int = 2,
-        latent_dim: int = 32,
-        max_traversal: int = 8,
-        traversals_train: int = 48,
-        traversals_eval: int = 200,
-        kmeans_iters: int = 8,
-        w_policy: float = 1.0,
-        eval_seed: int = 0,
-        lane_stride: int = 2,
-        w_teacher: float = 1.0,
-        teacher_draws: int = 6,
-        max_lateral: float = 2.0,
-        reach_cue: bool = True,
-        representative: str = "medoid",
-        path_stride: int = 2,
-        leader_points: int = 48,
-        latent: str = "categorical",
-        latent_modes: int = 6,
-        w_prior: float = 0.5,
-        w_modes: float = 1.0,
-        clusters: int | None = None,
-        selection: str = "size",
-        coverage_radius: float = 2.0,
-        traversals_val: int = 128,
-    ):
-        super().__init__(num_modes=num_modes, lr=lr, weight_decay=weight_decay, dropout=dropout)
-        self.reach_cue = reach_cue
-        if min(traversals_train, traversals_eval, traversals_val) < num_modes:
-            raise ModelError(
-                f"PGPMember: traversals_train/_val/_eval must be >= num_modes "
-                f"({num_modes}) to cluster into num_modes proposals"
-            )
-        if representative not in REPRESENTATIVES:
-            raise ModelError(
-                f"PGPMember: representative={representative!r} is not one of {REPRESENTATIVES}"
-            )
-        if latent not in LATENTS:
-            raise ModelError(f"PGPMember: latent={latent!r} is not one of {LATENTS}")
+    def __init__(self, hidden: int, gat_layers: int, lane_stride: int, dropout: float):
+        super().__init__()
         D = hidden
-        self.latent = latent
-        self.latent_modes = latent_modes
-        self.w_prior = w_prior
-        self.w_modes = w_modes
-        self.clusters = clusters
-        self.selection = selection
-        self.coverage_radius = coverage_radius
-        self.traversals_val = traversals_val
-        self._validating = False
-        self.latent_dim = latent_dim
-        self.max_traversal = max_traversal
-        self.traversals_train = traversals_train
-        self.traversals_eval = traversals_eval
-        self.kmeans_iters = kmeans_iters
-        self.w_policy = w_policy
-        self.eval_seed = eval_seed
         self.lane_stride = lane_stride
-        self.w_teacher = w_teacher
-        self.teacher_draws = teacher_draws
-        self.representative = representative
-        self.path_stride = path_stride
-        self.leader_points = leader_points
-
         self.target_enc = GRUEncoder(6, D)
         self.agent_enc = GRUEncoder(6, D)
         self.agent_type = nn.Embedding(2, D)
         self.lane_enc = GRUEncoder(7, D)
-        self.enc_drop = maybe_dropout(dropout)
+        self.drop = maybe_dropout(dropout)
         # Agent -> node attention.
         self.a2n_q, self.a2n_k, self.a2n_v = nn.Linear(D, D), nn.Linear(D, D), nn.Linear(D, D)
         self.a2n_out = nn.Linear(D, D)
         self.a2n_drop = maybe_dropout(dropout)
-        # Graph attention; succ edges are used in both directions, prox edges as given.
+        # Graph attention; successor edges are used in both directions, proximal ones as given.
         self.gat_succ = nn.ModuleList(GATConv(D, D, add_self_loops=True) for _ in range(gat_layers))
         self.gat_prox = nn.ModuleList(
             GATConv(D, D, add_self_loops=False) for _ in range(gat_layers)
         )
         self.gat_norm = nn.ModuleList(nn.LayerNorm(D) for _ in range(gat_layers))
         self.gat_drop = maybe_dropout(dropout)
-        # Policy.
-        self.edge_scorer = MLP(3 * D + 2, D, 1, dropout)
-        self.goal_scorer = MLP(2 * D, D, 1, dropout)
-        # Traversal aggregation and the latent-variable decoder (a profile along the path).
-        self.agg_q, self.agg_k, self.agg_v = nn.Linear(D, D), nn.Linear(D, D), nn.Linear(D, D)
-        self.agg_drop = maybe_dropout(dropout)
-        head_dim = 2 * D + latent_dim + MOTION_FEATURES + ROUTE_CUES
-        self.decoder = ProfileHead(head_dim, 4 * D, FUTURE_STEPS, dropout, max_lateral)
-        if latent == "categorical":
-            # z is one of latent_modes learned codes, drawn from a prior given the
-            # traversal: speed modes stay sharp (a continuous z smears them) and their
-            # probabilities are learned, so cluster sizes rank them.
-            self.latent_codes = nn.Embedding(latent_modes, latent_dim)
-            self.prior = MLP(head_dim - latent_dim, D, latent_modes, dropout)
 
-    def validation_step(self, batch: SceneBatch, batch_idx: int):
-        # Fewer traversals while fitting: validation only picks the best checkpoint, and
-        # 200 samples per target there would cost as much as training; proposals and
-        # test use traversals_eval.
-        self._validating = True
-        try:
-            return super().validation_step(batch, batch_idx)
-        finally:
-            self._validating = False
-
-    # -- encoders -------------------------------------------------------------
-    def _encode_nodes(self, batch: SceneBatch, target: torch.Tensor) -> torch.Tensor:
-        # Every lane_stride-th pose: segments are smooth, and the GRU is the costliest part.
-        poses, pose_mask = (
-            batch.lanes[:, :: self.lane_stride],
-            batch.lanes_mask[:, :: self.lane_stride],
+    def forward(self, batch: SceneBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        target = self.drop(
+            self.target_enc(
+                with_mask_channel(scale_motion(batch.hist), batch.hist_mask), batch.hist_mask
+            )
         )
-        nodes = self.enc_drop(self.lane_enc(lane_features(poses, pose_mask), pose_mask))
+        # Every lane_stride-th pose: segments are smooth, and the GRU is the costliest part.
+        stride = self.lane_stride
+        poses, pose_mask = batch.lanes[:, ::stride], batch.lanes_mask[:, ::stride]
+        nodes = self.drop(self.lane_enc(lane_features(poses, pose_mask), pose_mask))
         agents = self.agent_enc(
             with_mask_channel(scale_motion(batch.agents), batch.agents_mask), batch.agents_mask
         )
-        agents = self.enc_drop(agents + self.agent_type(batch.agents_type))
+        agents = self.drop(agents + self.agent_type(batch.agents_type))
         a, n = batch.agent_lane_edge_index
         if a.numel():
             score = (self.a2n_q(nodes)[n] * self.a2n_k(agents)[a]).sum(-1) / nodes.shape[1] ** 0.5
@@ -288,9 +129,21 @@ class PGPMember(MemberModule):
         for gat_s, gat_p, norm in zip(self.gat_succ, self.gat_prox, self.gat_norm):
             update = gat_s(nodes, succ) + gat_p(nodes, batch.prox_edge_index)
             nodes = norm(nodes + self.gat_drop(F.relu(update)))
-        return nodes
+        return target, nodes
 
-    def _policy(self, batch: SceneBatch, nodes: torch.Tensor, target: torch.Tensor):
+
+class Policy(nn.Module):
+    """PGP's discrete policy: log-probabilities of every node's outgoing edges (successor
+    or proximal) and of stopping there (the goal edge, column GOAL)."""
+
+    def __init__(self, hidden: int, dropout: float):
+        super().__init__()
+        D = hidden
+        self.edge_scorer = MLP(3 * D + 2, D, 1, dropout)
+        self.goal_scorer = MLP(2 * D, D, 1, dropout)
+
+    def forward(self, batch: SceneBatch, nodes: torch.Tensor, target: torch.Tensor):
+        """(log_prob [Nl, W], destination table [Nl, W])."""
         Nl = nodes.shape[0]
         src = torch.cat([batch.succ_edge_index[0], batch.prox_edge_index[0]])
         dst = torch.cat([batch.succ_edge_index[1], batch.prox_edge_index[1]])
@@ -311,331 +164,284 @@ class PGPMember(MemberModule):
             logits = logits.index_put((src, slot), self.edge_scorer(edge_in).squeeze(-1))
         return torch.log_softmax(logits, dim=-1), dest
 
-    # -- traversals -----------------------------------------------------------
-    def _start_nodes(self, batch: SceneBatch, count: int, generator) -> torch.Tensor:
-        """[B, count] global start-node ids, -1 for samples without any lane node.
 
-        Uniform over the sample's start nodes; a sample without one starts at its node
-        nearest to the target (the agent-frame origin)."""
-        B, Nl = batch.size, batch.lanes.shape[0]
-        ids, has = dense_by_batch(torch.arange(Nl, device=batch.lanes.device), batch.lanes_batch, B)
-        start, _ = dense_by_batch(batch.lane_is_start, batch.lanes_batch, B)
-        dist = batch.lanes[..., :2].norm(dim=-1).masked_fill(~batch.lanes_mask, float("inf"))
-        dist, _ = dense_by_batch(dist.amin(dim=1), batch.lanes_batch, B)
-        dist = dist.masked_fill(~has, float("inf"))
-        weight = (start & has).float()
-        no_start = weight.sum(1) == 0
-        nearest = F.one_hot(dist.argmin(dim=1), ids.shape[1]).float()
-        weight = torch.where(no_start.unsqueeze(1), nearest, weight)
-        slots = torch.multinomial(weight, count, replacement=True, generator=generator)
-        nodes = ids.gather(1, slots)
-        return torch.where(has.any(1, keepdim=True), nodes, torch.full_like(nodes, -1))
+def start_nodes(batch: SceneBatch, count: int, generator=None) -> torch.Tensor:
+    """[B, count] global start-node ids, -1 for samples without any lane node.
 
-    def _traverse(self, start: torch.Tensor, log_prob: torch.Tensor, dest: torch.Tensor, generator):
-        """Roll the policy from start [B, S] for max_traversal nodes -> visited [B, S, L]."""
-        current = start.flatten()
-        alive = current >= 0
-        current = current.clamp(min=0)
-        # A diverged policy (NaN) must not crash sampling: the NaN reaches the loss instead,
-        # whose check names the step and samples.
-        prob = torch.nan_to_num(log_prob.detach().exp(), nan=0.0)
-        prob[:, GOAL] += (prob.sum(-1) <= 0).to(prob.dtype)
-        visited = []
-        for _ in range(self.max_traversal):
-            visited.append(torch.where(alive, current, torch.full_like(current, -1)))
-            if prob.shape[0] == 0:
-                break
-            choice = torch.multinomial(prob[current], 1, generator=generator).squeeze(1)
-            nxt = dest[current, choice]
-            alive = alive & (nxt >= 0)
-            current = torch.where(alive, nxt, current)
-        return torch.stack(visited, dim=-1).view(*start.shape, -1)
+    Uniform over the sample's start nodes; a sample without one starts at its node
+    nearest to the target (the agent-frame origin)."""
+    B, Nl = batch.size, batch.lanes.shape[0]
+    if Nl == 0:
+        return torch.full((B, count), -1, dtype=torch.long, device=batch.lanes.device)
+    ids, has = to_dense_batch(
+        torch.arange(Nl, device=batch.lanes.device), batch.lanes_batch, batch_size=B
+    )
+    start, _ = to_dense_batch(batch.lane_is_start, batch.lanes_batch, batch_size=B)
+    dist = batch.lanes[..., :2].norm(dim=-1).masked_fill(~batch.lanes_mask, float("inf"))
+    dist, _ = to_dense_batch(dist.amin(dim=1), batch.lanes_batch, batch_size=B)
+    dist = dist.masked_fill(~has, float("inf"))
+    weight = (start & has).float()
+    no_start = weight.sum(1) == 0
+    nearest = F.one_hot(dist.argmin(dim=1), ids.shape[1]).float()
+    weight = torch.where(no_start.unsqueeze(1), nearest, weight)
+    slots = torch.multinomial(weight, count, replacement=True, generator=generator)
+    nodes = ids.gather(1, slots)
+    return torch.where(has.any(1, keepdim=True), nodes, torch.full_like(nodes, -1))
 
-    def _routes(self, batch: SceneBatch, visited: torch.Tensor):
-        """Distinct paths [U, P, 2], which of them each traversal [B, S, L] takes [B, S], and
-        the route cues [B, S, ROUTE_CUES].
 
-        Sampled traversals repeat a lot (a few routes per target), so paths and cues are
-        built once per distinct (sample, traversal)."""
+def traverse(
+    start: torch.Tensor, log_prob: torch.Tensor, dest: torch.Tensor, steps: int, generator=None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Roll the policy from start [B, S] for `steps` nodes -> (visited [B, S, steps], -1
+    once the goal edge was taken or for a sample without nodes; key [B, S], one integer per
+    distinct traversal: the start node and the edge slots taken)."""
+    current = start.flatten()
+    alive = current >= 0
+    current = current.clamp(min=0)
+    # A diverged policy (NaN) must not crash sampling: the NaN reaches the loss instead,
+    # whose check names the step and samples.
+    prob = torch.nan_to_num(log_prob.detach().exp(), nan=0.0)
+    prob[:, GOAL] += (prob.sum(-1) <= 0).to(prob.dtype)
+    cum = prob.cumsum(-1)
+    width = max(prob.shape[1], 1)
+    key = start.flatten() + 1
+    visited = []
+    for _ in range(steps):
+        visited.append(torch.where(alive, current, torch.full_like(current, -1)))
+        if prob.shape[0] == 0:
+            key = key * width
+            continue
+        # Inverse-CDF draw of an edge slot (a multinomial per row, several times faster).
+        row = cum[current]
+        u = torch.rand(row.shape[0], 1, generator=generator, device=row.device) * row[:, -1:]
+        choice = (u > row).sum(-1).clamp(max=width - 1)
+        nxt = dest[current, choice]
+        choice = torch.where(alive, choice, torch.zeros_like(choice))
+        key = key * width + choice
+        alive = alive & (nxt >= 0)
+        current = torch.where(alive, nxt, current)
+    return torch.stack(visited, dim=-1).view(*start.shape, -1), key.view(start.shape)
+
+
+def gt_sequence(batch: SceneBatch) -> torch.Tensor:
+    """Ids of the nodes the ground truth visits, grouped by sample, in visiting order."""
+    visited = torch.nonzero(batch.lane_visit >= 0).squeeze(1)
+    if visited.numel() == 0:
+        return visited
+    b = batch.lanes_batch[visited]
+    key = b * (int(batch.lane_visit.max()) + 1) + batch.lane_visit[visited]
+    return visited[torch.argsort(key)]
+
+
+def policy_nll(batch: SceneBatch, log_prob: torch.Tensor, dest: torch.Tensor) -> torch.Tensor:
+    """Behaviour cloning: NLL of the ground-truth traversal, the edges between consecutively
+    visited nodes (lane_visit order) and the goal at the last visited node, per sample.
+    Transitions that are not edges of the graph are skipped."""
+    visited = gt_sequence(batch)
+    if visited.numel() == 0:
+        return log_prob.sum() * 0.0
+    b = batch.lanes_batch[visited]
+    same = b[:-1] == b[1:]
+    src, dst = visited[:-1][same], visited[1:][same]
+    match = dest[src] == dst.unsqueeze(1)
+    has_edge = match.any(1)
+    edge_lp = log_prob[src[has_edge], match[has_edge].float().argmax(1)]
+    is_last = torch.ones_like(b, dtype=torch.bool)
+    is_last[:-1] = ~same
+    goal_lp = log_prob[visited[is_last], GOAL]
+    return -(edge_lp.sum() + goal_lp.sum()) / int(is_last.sum())
+
+
+class TraversalAttention(nn.Module):
+    """PGP's selective aggregation: attention, queried by the target, over the node
+    encodings (plus a positional embedding) along each traversal."""
+
+    def __init__(self, hidden: int, length: int, dropout: float):
+        super().__init__()
+        D = hidden
+        self.q, self.k, self.v = nn.Linear(D, D), nn.Linear(D, D), nn.Linear(D, D)
+        self.position = nn.Embedding(length, D)
+        self.drop = maybe_dropout(dropout)
+
+    def forward(self, nodes, target, visited, owner) -> torch.Tensor:
+        """Traversals visited [U, L] (node ids, -1 = none) of samples owner [U] -> context
+        [U, D] (zeros for an empty traversal).
+
+        The projections are linear, so keys and values are projected once per node and
+        per position rather than once per (traversal, position)."""
+        valid = visited >= 0
+        if nodes.shape[0] == 0:
+            return target.new_zeros(visited.shape[0], target.shape[1])
+        L, scale = visited.shape[1], nodes.shape[1] ** -0.5
+        position = self.position.weight[:L]
+        query = self.q(target)[owner]  # [U, D]
+        node_k, node_v = self.k(nodes), self.v(nodes)
+        pos_k = position @ self.k.weight.T  # the bias is in node_k already
+        pos_v = position @ self.v.weight.T
+        index = visited.clamp(min=0)
+        score = (node_k[index] * query.unsqueeze(1)).sum(-1) + query @ pos_k.T
+        weight = torch.softmax((score * scale).masked_fill(~valid, NEG_INF), dim=-1)
+        weight = self.drop(weight) * valid.any(-1, keepdim=True)
+        return torch.einsum("ul,uld->ud", weight, node_v[index]) + weight @ pos_v
+
+
+# -- clustering --------------------------------------------------------------------------
+def ward_ranks(size: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """PGP's ranking of clusters (sizes [B, K], centres [B, K, D]) -> ranks [B, K] in 1..K.
+
+    Repeatedly merge the two clusters with the smallest Ward distance (n1 n2 / (n1 + n2)
+    times the centre distance); the smaller of the two gets the lowest rank still free
+    (K, then K - 1, ...), and the pair becomes one cluster at their weighted mean."""
+    B, K, _ = centres.shape
+    size = size.to(centres.dtype).clamp_min(1e-6).clone()
+    centres = centres.clone()
+    alive = torch.ones(B, K, dtype=torch.bool, device=centres.device)
+    ranks = torch.ones(B, K, dtype=torch.long, device=centres.device)
+    rows = torch.arange(B, device=centres.device)
+    eye = torch.eye(K, dtype=torch.bool, device=centres.device)
+    for rank in range(K, 1, -1):
+        n1, n2 = size.unsqueeze(2), size.unsqueeze(1)
+        ward = n1 * n2 / (n1 + n2) * torch.cdist(centres, centres)
+        usable = alive.unsqueeze(2) & alive.unsqueeze(1) & ~eye
+        ward = ward.masked_fill(~usable, float("inf"))
+        pair = ward.flatten(1).argmin(1)
+        a, b = pair // K, pair % K
+        small = torch.where(size[rows, a] <= size[rows, b], a, b)
+        big = torch.where(small == a, b, a)
+        ranks[rows, small] = rank
+        merged = size[rows, small] + size[rows, big]
+        centres[rows, big] = (
+            size[rows, big, None] * centres[rows, big]
+            + size[rows, small, None] * centres[rows, small]
+        ) / merged.unsqueeze(-1)
+        size[rows, big] = merged
+        alive[rows, small] = False
+    return ranks
+
+
+class PGPMember(MemberModule):
+    def __init__(
+        self,
+        decoder: str = "xy",
+        num_modes: int = 10,
+        hidden: int = 32,
+        lr: float = 3e-3,
+        weight_decay: float = 0.0,
+        dropout: float = 0.0,
+        gat_layers: int = 2,
+        lane_stride: int = 2,
+        latent_dim: int = 5,
+        decoder_hidden: int = 128,
+        max_traversal: int = 8,
+        samples_train: int = 64,
+        samples_val: int = 200,
+        samples_eval: int = 1000,
+        kmeans_iters: int = 10,
+        kmeans_stride: int = 3,
+        probabilities: str = "rank",
+        w_modes: float = 1.0,
+        w_policy: float = 0.5,
+        eval_seed: int = 0,
+    ):
+        super().__init__(num_modes=num_modes, lr=lr, weight_decay=weight_decay, dropout=dropout)
+        self.check_decoder(decoder, "xy")
+        if min(samples_train, samples_val, samples_eval) < num_modes:
+            raise ModelError(
+                f"PGPMember: samples_train/_val/_eval must be >= num_modes ({num_modes}) "
+                "to cluster the samples into num_modes modes"
+            )
+        if probabilities not in PROBABILITIES:
+            raise ModelError(
+                f"PGPMember: probabilities={probabilities!r} is not one of {PROBABILITIES}"
+            )
+        D = hidden
+        self.graph = GraphEncoder(D, gat_layers, lane_stride, dropout)
+        self.policy = Policy(D, dropout)
+        self.aggregate = TraversalAttention(D, max_traversal, dropout)
+        # The latent-variable decoder: [target, context, z] -> hidden -> T xy offsets.
+        self.hidden = nn.Linear(2 * D + latent_dim, decoder_hidden)
+        self.dec_drop = maybe_dropout(dropout)
+        self.out = nn.Linear(decoder_hidden, 2 * FUTURE_STEPS)
+
+    def _sample_count(self) -> int:
+        h = self.hparams
+        if self.training:
+            return h.samples_train
+        # Validation while fitting only picks the best checkpoint: fewer samples there.
+        return h.samples_val if self.validating else h.samples_eval
+
+    def _aggregate_distinct(self, nodes, target, visited, key) -> torch.Tensor:
+        """Context [B * S, D] of traversals visited [B, S, L]: sampled traversals repeat a
+        lot (a few routes per target), so each distinct one (key [B, S]) is aggregated once."""
         B, S, L = visited.shape
-        owner = torch.arange(B, device=visited.device).view(B, 1, 1).expand(B, S, 1)
-        keys = torch.cat([owner, visited], dim=-1).view(B * S, L + 1)
-        unique, inverse = torch.unique(keys, dim=0, return_inverse=True)
-        stride = self.path_stride
-        paths, ends = traversal_paths(
-            batch.lanes[:, ::stride, :2], batch.lanes_mask[:, ::stride], unique[:, 1:]
-        )
-        cues = self._route_cues(batch, paths, ends, unique[:, 0], self.leader_points)
-        flags = traversal_point_features(
-            self._pose_flags(batch)[:, ::stride], batch.lanes_mask[:, ::stride], unique[:, 1:]
-        )
-        s0, _ = project(paths, paths.new_zeros(paths.shape[0], 2))
-        cum, _, _ = arclength(paths)
-        events = first_ahead(cum, flags > 0.5, s0).flatten(1)
-        if not self.reach_cue:  # how far the lanes reach: known along the GT traversal only
-            cues[:, CUE_FEATURES] = 0.0
-        cues = torch.cat([cues, events], dim=-1)
-        return paths, inverse.view(B, S), cues[inverse].view(B, S, -1)
-
-    def _pose_flags(self, batch: SceneBatch) -> torch.Tensor:
-        """[Nl, P, 3] per lane pose: on a stop line, on a pedestrian crossing, and the last
-        (strided) pose of a node with several successors (where undecided drivers slow)."""
-        Nl, P = batch.lanes_mask.shape
-        src = batch.succ_edge_index[0]
-        branching = torch.bincount(src, minlength=Nl)[:Nl] > 1
-        strided = torch.zeros_like(batch.lanes_mask)
-        strided[:, :: self.path_stride] = True
-        steps = torch.arange(P, device=batch.lanes_mask.device)
-        valid = batch.lanes_mask & strided
-        last = torch.where(valid, steps, torch.zeros_like(steps)).amax(1)
-        junction = (steps == last.unsqueeze(1)) & branching.unsqueeze(1) & valid
-        return torch.cat([batch.lanes[..., 3:5], junction.unsqueeze(-1).to(batch.lanes.dtype)], -1)
-
-    @staticmethod
-    def _route_cues(batch: SceneBatch, paths, ends, owner, leader_points: int) -> torch.Tensor:
-        """[U, ROUTE_CUES] for paths [U, P, 2] of samples owner [U]: path_cues with the
-        leader along each path, and how far the traversal's lanes reach ahead of the
-        target (a traversal that stops early says the vehicle does not get far)."""
-        now = batch.agents[:, -1, :3]
-        agents, listed = dense_by_batch(now, batch.agents_batch, batch.size)  # [B, A, 3]
-        valid, _ = dense_by_batch(batch.agents_mask[:, -1], batch.agents_batch, batch.size)
-        agents, valid = agents[owner], (valid & listed)[owner]
-        # Only the first poses matter for who is ahead within the horizon.
-        lead, has = leader_along(paths[:, :leader_points], agents[..., :2], valid)
-        lead = agents.gather(1, lead.view(-1, 1, 1).expand(-1, 1, 3)).squeeze(1)
-        cues = path_cues(paths, lead[:, :2], lead[:, 2], has)
-        s0, _ = project(paths, paths.new_zeros(paths.shape[0], 2))
-        reach = ((ends - s0) / 50.0).clamp(-1.0, 3.0)
-        return torch.cat([cues, reach.unsqueeze(-1)], dim=-1)
+        if (nodes.shape[0] + 1) * self.policy_width**L >= 2**62:  # keys may overflow
+            owner = torch.arange(B, device=visited.device).view(B, 1, 1).expand(B, S, 1)
+            key = torch.cat([owner, visited], dim=-1).flatten(0, 1)
+            _, inverse = torch.unique(key, dim=0, return_inverse=True)
+        else:
+            _, inverse = torch.unique(key.flatten(), return_inverse=True)
+        first = torch.full((int(inverse.max()) + 1,), B * S, device=key.device)
+        first = first.scatter_reduce(0, inverse, torch.arange(B * S, device=key.device), "amin")
+        owner = first // S
+        distinct = visited.flatten(0, 1)[first]
+        return self.aggregate(nodes, target, distinct, owner)[inverse]
 
     def forward(self, batch: SceneBatch) -> PGPOutput:
-        B = batch.size
+        h = self.hparams
+        B, S, T = batch.size, self._sample_count(), FUTURE_STEPS
         generator = None
         if not self.training:  # repeatable evaluation: MC passes then differ only by dropout
-            generator = torch.Generator(device=batch.hist.device).manual_seed(self.eval_seed)
-        S = self.traversals_train if self.training else self.traversals_eval
-        if self._validating:
-            S = self.traversals_val
-
-        target = self.enc_drop(
-            self.target_enc(
-                with_mask_channel(scale_motion(batch.hist), batch.hist_mask), batch.hist_mask
-            )
+            generator = torch.Generator(device=batch.hist.device).manual_seed(h.eval_seed)
+        target, nodes = self.graph(batch)
+        log_prob, dest = self.policy(batch, nodes, target)
+        self.policy_width = dest.shape[1]
+        visited, key = traverse(
+            start_nodes(batch, S, generator), log_prob, dest, h.max_traversal, generator
         )
-        nodes = self._encode_nodes(batch, target)
-        log_prob, dest = self._policy(batch, nodes, target)
-        visited = self._traverse(self._start_nodes(batch, S, generator), log_prob, dest, generator)
-
-        context = self._aggregate(nodes, target, visited)
-        paths, which, cues = self._routes(batch, visited)
-        z = self._draw_latent(batch, target, context, cues, generator)
-        samples = self._decode(batch, target, context, z, (paths, which), cues).flatten(2)
+        context = self._aggregate_distinct(nodes, target, visited, key)
+        z = torch.randn(B * S, h.latent_dim, generator=generator, device=target.device)
+        hidden = F.leaky_relu(
+            self.hidden(torch.cat([target.repeat_interleave(S, 0), context, z], -1))
+        )
+        samples = self.out(self.dec_drop(hidden)).view(B, S, T * 2) * POSITION_SCALE
 
         K = self.num_modes
-        clusters = max(self.clusters or K, K)
-        assign, size, centres = batched_kmeans(samples.detach(), clusters, self.kmeans_iters)
-        modes = self._representatives(samples, assign, centres)
-        if self.selection == "coverage":
-            modes, size = self._coverage_select(samples, modes, size, K)
+        coarse = samples.detach().view(B, S, T, 2)[:, :, h.kmeans_stride - 1 :: h.kmeans_stride]
+        assign, size, centres = batched_kmeans(coarse.flatten(2), K, h.kmeans_iters)
+        modes = cluster_means(samples, assign, K)
+        if (size == 0).any():  # an emptied cluster: the sample nearest its centre
+            nearest = torch.cdist(centres, coarse.flatten(2)).argmin(-1)  # [B, K]
+            fallback = samples.gather(1, nearest.unsqueeze(-1).expand(-1, -1, T * 2))
+            modes = torch.where((size > 0).unsqueeze(-1), modes, fallback)
+        if h.probabilities == "rank":
+            score = 1.0 / ward_ranks(size, centres).to(samples.dtype)
         else:
-            # The N largest clusters are the proposals; a smaller cluster's mass goes to
-            # the kept one nearest to it, so probabilities stay cluster sizes.
-            kept = size.argsort(dim=1, descending=True, stable=True)[:, :K]
-            modes = modes.gather(1, kept.unsqueeze(-1).expand(-1, -1, modes.shape[-1]))
-            size = self._folded_sizes(size, centres, kept)
-        order = size.argsort(dim=1, descending=True, stable=True)
-        modes = modes.gather(1, order.unsqueeze(-1).expand(-1, -1, modes.shape[-1]))
-        # Cluster sizes; a floor keeps an emptied cluster's mode a proposal (zero = padding).
-        prob = (size.gather(1, order).to(samples.dtype) / S).clamp_min(MIN_MASS)
-        prob = prob / prob.sum(1, keepdim=True)
-        teacher, teacher_prior = None, None
-        if self.training and self.w_teacher > 0:
-            teacher, teacher_prior = self._teacher_forced(batch, nodes, target)
+            score = size.to(samples.dtype)
+        prob = (score / score.sum(1, keepdim=True)).clamp_min(MIN_MASS)
+        order = prob.argsort(dim=1, descending=True, stable=True)
+        modes = modes.gather(1, order.unsqueeze(-1).expand(-1, -1, T * 2))
+        prob = prob.gather(1, order)
         return PGPOutput(
-            teacher_prior=teacher_prior,
-            traj=modes.view(B, K, FUTURE_STEPS, 2),
-            prob=prob,
+            traj=modes.view(B, K, T, 2),
+            prob=prob / prob.sum(1, keepdim=True),
             edge_log_prob=log_prob,
             edge_dest=dest,
-            teacher_traj=teacher,
         )
-
-    def _coverage_select(self, samples, candidates, size, count):
-        """Greedy max coverage: repeatedly keep the cluster representative (of candidates
-        [B, C, T*2]; empty clusters never) that comes within coverage_radius metres at every
-        step of the most samples [B, S, T*2] not covered yet. Returns the kept [B, count,
-        T*2] and the sizes [B, count] of the clusters formed by giving every sample to its
-        nearest kept one. A miss is a best mode >= 2 m off somewhere, so the top modes
-        should each cover as much of the decoded distribution as possible."""
-        B, S, _ = samples.shape
-        pts = samples.detach().view(B, S, FUTURE_STEPS, 2)
-        cand = candidates.detach().view(B, -1, FUTURE_STEPS, 2)
-        gap = (cand.unsqueeze(2) - pts.unsqueeze(1)).norm(dim=-1).amax(-1)  # [B, C, S]
-        covers = gap <= self.coverage_radius
-        uncovered = torch.ones(B, S, dtype=torch.bool, device=samples.device)
-        usable = size > 0
-        rows = torch.arange(B, device=samples.device)
-        picks = []
-        for _ in range(count):
-            gain = (covers & uncovered.unsqueeze(1)).sum(-1).to(samples.dtype)
-            gain = gain + usable.to(samples.dtype) * 0.5  # ties: a real cluster first
-            if picks:
-                gain = gain.scatter(1, torch.stack(picks, 1), -1.0)
-            pick = gain.argmax(1)
-            uncovered = uncovered & ~covers[rows, pick]
-            picks.append(pick)
-        picks = torch.stack(picks, 1)
-        home = gap.gather(1, picks.unsqueeze(-1).expand(-1, -1, S)).argmin(1)  # [B, S]
-        kept = candidates.gather(1, picks.unsqueeze(-1).expand(-1, -1, candidates.shape[-1]))
-        return kept, F.one_hot(home, count).sum(1)
-
-    @staticmethod
-    def _folded_sizes(size, centres, kept) -> torch.Tensor:
-        """Cluster sizes [B, K] of the kept clusters kept [B, K] (indices into size [B, C])
-        after each dropped cluster adds its size to the kept cluster nearest to it."""
-        kept_centres = centres.gather(1, kept.unsqueeze(-1).expand(-1, -1, centres.shape[-1]))
-        home = torch.cdist(centres, kept_centres).argmin(-1)  # [B, C] nearest kept slot
-        folded = torch.zeros_like(kept, dtype=centres.dtype)
-        return folded.scatter_add_(1, home, size.to(centres.dtype))
-
-    def _representatives(self, samples, assign, centres) -> torch.Tensor:
-        """One trajectory per cluster [B, K, T*2]. "mean": the members' mean (blurs two
-        speeds, or two routes, into one in between); "medoid": the member nearest to that
-        mean, a trajectory the decoder actually drew along one path. Empty clusters keep
-        their k-means centre."""
-        K = centres.shape[1]
-        size = F.one_hot(assign, K).sum(1)
-        means = cluster_means(samples, assign, K)
-        if self.representative == "medoid":
-            dist = torch.cdist(samples.detach(), means.detach())  # [B, S, K]
-            member = F.one_hot(assign, K).bool()
-            pick = dist.masked_fill(~member, float("inf")).argmin(1)  # [B, K]
-            means = samples.gather(1, pick.unsqueeze(-1).expand(-1, -1, samples.shape[-1]))
-        return torch.where(size.unsqueeze(-1) > 0, means, centres)
-
-    def _aggregate(self, nodes, target, visited) -> torch.Tensor:
-        """Attention over each traversal's visited nodes [B, S, L] (-1 = none), queried by
-        the target -> one context per traversal [B, S, D] (zeros for an empty one)."""
-        valid = visited >= 0
-        keys = self.agg_k(nodes)[visited.clamp(min=0)]  # [B, S, L, D]
-        values = self.agg_v(nodes)[visited.clamp(min=0)]
-        query = self.agg_q(target)[:, None, None]
-        score = (keys * query).sum(-1) / keys.shape[-1] ** 0.5
-        weight = self.agg_drop(torch.softmax(score.masked_fill(~valid, NEG_INF), dim=-1))
-        return (weight.unsqueeze(-1) * values).sum(2) * valid.any(-1, keepdim=True)
-
-    @staticmethod
-    def _condition(batch, target, context, cues) -> torch.Tensor:
-        """What the decoder and the prior see per traversal [B, S, F]: target, traversal
-        context, recent motion and route cues."""
-        B, S, _ = context.shape
-        motion = recent_motion(batch).unsqueeze(1).expand(B, S, -1)
-        return torch.cat([target.unsqueeze(1).expand(B, S, -1), context, motion, cues], -1)
-
-    def _draw_latent(self, batch, target, context, cues, generator) -> torch.Tensor:
-        """z [B, S, latent_dim] per traversal: N(0, I), or a code drawn from the prior."""
-        B, S, _ = context.shape
-        if self.latent == "gaussian":
-            return torch.randn(B, S, self.latent_dim, generator=generator, device=target.device)
-        logits = self.prior(self._condition(batch, target, context, cues))
-        prob = torch.nan_to_num(torch.softmax(logits.detach(), -1), nan=1.0).flatten(0, 1)
-        code = torch.multinomial(prob, 1, generator=generator).view(B, S)
-        return self.latent_codes(code)
-
-    def _decode(self, batch, target, context, z, paths, cues) -> torch.Tensor:
-        """Trajectories [B, S, T, 2]: a speed profile and lateral offsets from (target,
-        traversal context, z, recent motion, route cues), decoded along each path: paths
-        is either [B, S, P, 2] or (distinct paths [U, P, 2], index [B, S] into them)."""
-        B, S, _ = context.shape
-        dec_in = torch.cat([self._condition(batch, target, context, cues), z], -1)
-        speed_now = torch.nan_to_num(batch.hist[:, -1, 2], nan=0.0).view(B, 1).expand(B, S)
-        travelled, lateral = self.decoder(dec_in, speed_now)
-        if not isinstance(paths, tuple):
-            paths = (paths.flatten(0, 1), torch.arange(B * S, device=z.device).view(B, S))
-        return decode_along_shared(*paths, travelled, lateral)
-
-    def _teacher_forced(self, batch, nodes, target):
-        """Decoded futures [B, draws, T, 2] along the ground-truth traversal's path, so the
-        decoder learns the speed profiles of the route it is given, and (categorical
-        latent) the prior's logits [B, latent_modes] there; (None, None) if no sample has
-        a ground-truth traversal. The draws are every code (categorical) or teacher_draws
-        samples of z (gaussian)."""
-        ordered = self._gt_sequence(batch)
-        if ordered.numel() == 0:
-            return None, None
-        seq, seq_mask = dense_by_batch(ordered, batch.lanes_batch[ordered], batch.size)
-        seq = torch.where(seq_mask, seq, torch.full_like(seq, -1))[:, : self.max_traversal]
-        context = self._aggregate(nodes, target, seq.unsqueeze(1))
-        paths, which, cues = self._routes(batch, seq.unsqueeze(1))
-        prior = None
-        if self.latent == "categorical":
-            Z = self.latent_modes
-            prior = self.prior(self._condition(batch, target, context, cues)).squeeze(1)
-            z = self.latent_codes.weight.expand(batch.size, -1, -1)
-        else:
-            Z = self.teacher_draws
-            z = torch.randn(batch.size, Z, self.latent_dim, device=target.device)
-        context, which, cues = (
-            context.expand(-1, Z, -1),
-            which.expand(-1, Z),
-            cues.expand(-1, Z, -1),
-        )
-        return self._decode(batch, target, context, z, (paths, which), cues), prior
-
-    # -- losses -----------------------------------------------------------------
-    @staticmethod
-    def _gt_sequence(batch: SceneBatch) -> torch.Tensor:
-        """Ids of the nodes the ground truth visits, grouped by sample, in visiting order."""
-        visited = torch.nonzero(batch.lane_visit >= 0).squeeze(1)
-        if visited.numel() == 0:
-            return visited
-        b = batch.lanes_batch[visited]
-        key = b * (int(batch.lane_visit.max()) + 1) + batch.lane_visit[visited]
-        return visited[torch.argsort(key)]
-
-    def _policy_nll(self, batch: SceneBatch, out: PGPOutput) -> torch.Tensor:
-        """NLL of the ground-truth traversal: the edges between consecutively visited nodes
-        (lane_visit order) and the goal at the last visited node. Transitions that are
-        not edges of the graph are skipped."""
-        visited = self._gt_sequence(batch)
-        if visited.numel() == 0:
-            return out.edge_log_prob.sum() * 0.0
-        b = batch.lanes_batch[visited]
-        same = b[:-1] == b[1:]
-        src, dst = visited[:-1][same], visited[1:][same]
-        match = out.edge_dest[src] == dst.unsqueeze(1)
-        has_edge = match.any(1)
-        edge_lp = out.edge_log_prob[src[has_edge], match[has_edge].float().argmax(1)]
-        is_last = torch.ones_like(b, dtype=torch.bool)
-        is_last[:-1] = ~same
-        goal_lp = out.edge_log_prob[visited[is_last], GOAL]
-        samples = int(is_last.sum())
-        return -(edge_lp.sum() + goal_lp.sum()) / samples
-
-    @staticmethod
-    def _best_of(traj: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Smooth L1 in metres (1 m knee: L1-like on the errors that decide a miss) of the
-        best of traj [B, M, T, 2] by ADE, per sample [B], and which one that was [B]."""
-        best = ade(traj.detach(), gt).argmin(1)
-        winner = traj[torch.arange(traj.shape[0], device=traj.device), best]
-        return F.smooth_l1_loss(winner, gt, reduction="none").mean((1, 2)), best
 
     def losses(self, batch: SceneBatch, out: PGPOutput) -> dict[str, torch.Tensor]:
-        min_ade = self._best_of(out.traj, batch.gt)[0].mean()
-        policy = self._policy_nll(batch, out)
-        terms = {"min_ade": min_ade, "policy": policy}
-        loss = self.w_modes * min_ade + self.w_policy * policy
-        if out.teacher_traj is not None:
-            has_gt = torch.zeros(batch.size, dtype=torch.bool, device=batch.gt.device)
-            has_gt[batch.lanes_batch[batch.lane_visit >= 0]] = True
-            # Best of a few z draws: the latent keeps the freedom to vary along the path.
-            teacher, best = self._best_of(out.teacher_traj, batch.gt)
-            teacher = teacher[has_gt].mean()
-            terms["teacher"] = teacher
-            loss = loss + self.w_teacher * teacher
-            if out.teacher_prior is not None:  # the prior learns which code wins
-                prior = F.cross_entropy(out.teacher_prior[has_gt], best[has_gt])
-                terms["prior"] = prior
-                loss = loss + self.w_prior * prior
-        terms["loss"] = loss
-        return terms
+        # minADE_K of the cluster means, in metres (PGP's L2 ADE).
+        ade = (out.traj - batch.gt.unsqueeze(1)).norm(dim=-1).mean(-1)  # [B, K]
+        min_ade = ade.amin(dim=1).mean()
+        policy = policy_nll(batch, out.edge_log_prob, out.edge_dest)
+        loss = self.hparams.w_modes * min_ade + self.hparams.w_policy * policy
+        return {"min_ade": min_ade, "policy": policy, "loss": loss}
+
+
+def build(decoder: str = "xy", xy: dict | None = None, path: dict | None = None, **common):
+    """The PGP member with its own latent-variable xy decoder (default) or the lane-path
+    ablation."""
+    from models.pgp_path import PGPPathMember
+
+    return build_member(
+        "pgp", decoder, {"xy": (PGPMember, xy), "path": (PGPPathMember, path)}, common
+    )

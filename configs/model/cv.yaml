@@ -1,4 +1,5 @@
 name: cv             # used in member paths
+decoder: cv          # no learned decoder: the constant-velocity rollout
 max_epochs: 1        # nothing is fitted; one pass lets Lightning validate and checkpoint
 module:
   _target_: models.baselines.ConstantVelocity

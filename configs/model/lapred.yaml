@@ -1,18 +1,32 @@
 name: lapred         # used in member paths
-max_epochs: 12       # training length for the demo world on CPU
+decoder: xy          # xy: LaPred's own K mode heads of xy; path: the lane-path ablation
+epochs: {xy: 8, path: 12}  # training length per decoder on the demo world, CPU
+max_epochs: ${model.epochs.${model.decoder}}
 module:
-  _target_: models.lapred.LaPredMember
-  num_modes: 10
-  hidden: 32
-  lr: 3.0e-3
-  weight_decay: 0.0
-  lane_stride: 2       # conv stride over the 50 candidate points before the LSTM
-  heads_per_lane: 6    # J speed/offset profiles decoded along every candidate lane
-  w_regression: 1.0    # winner-takes-all smooth L1 (among the labelled lane's heads)
-  w_mode: 0.5          # head classification (CE on the winning head, given the lane)
-  w_lane: 0.5          # lane classification on cand_label
-  w_offlane: 0.1       # off-lane hinge on the winning head's lateral offset
-  offlane_margin: 1.0  # metres from the lane before the hinge bites
-  lane_tolerance: 1.0  # m: every candidate the ground truth stays this close to is a right lane
-  nms_distance: 0.5    # m: output modes closer than this (max pointwise) are merged
-  shortlist: 30        # the most probable (lane, head) pairs that the suppression chooses among
+  _target_: models.lapred.build
+  decoder: ${model.decoder}
+  xy:                  # models.lapred.LaPredMember
+    num_modes: 10
+    hidden: 64
+    lr: 3.0e-3
+    weight_decay: 0.0
+    lane_stride: 2       # conv stride over the 50 candidate points before the LSTM
+    w_regression: 1.0    # winner-takes-all smooth L1 (the mode with the closest endpoint)
+    w_mode: 1.0          # mode classification (CE on the least squared error mode)
+    w_lane: 0.3          # lane classification (lane attention on cand_label)
+    w_offlane: 1.0       # off-lane: further from the labelled lane than the ground truth
+  path:                # models.lapred_path.LaPredPathMember (ablation)
+    num_modes: 10
+    hidden: 32
+    lr: 3.0e-3
+    weight_decay: 0.0
+    lane_stride: 2
+    heads_per_lane: 6    # J speed/offset profiles decoded along every candidate lane
+    w_regression: 1.0
+    w_mode: 0.5
+    w_lane: 0.5
+    w_offlane: 0.1
+    offlane_margin: 1.0  # metres from the lane before the hinge bites
+    lane_tolerance: 1.0  # m: every candidate the ground truth stays this close to is a right lane
+    nms_distance: 0.5    # m: output modes closer than this (max pointwise) are merged
+    shortlist: 30        # the most probable (lane, head) pairs that the suppression chooses among

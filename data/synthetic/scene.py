@@ -11,11 +11,15 @@ from data.synthetic.lane_graph import LaneGraph
 from data.synthetic.roads import RoadNetwork
 from data.synthetic.traffic import (
     STEPS_PER_FRAME,
+    WANDER_MAX,
+    WANDER_STD,
+    WANDER_TAU,
     Vehicles,
     occupancy,
     own_occupancy,
     positions,
     step,
+    wander_drive_std,
 )
 
 FRAMES = 40  # key frames per scene (20 s at 2 Hz)
@@ -75,6 +79,8 @@ def _spawn(
         n, 3
     )
     v0 = np.array([rng.uniform(*VEHICLE_TYPES[c][4]) for c in cats])
+    lat_std = rng.uniform(*WANDER_STD, n)
+    lat_tau = rng.uniform(*WANDER_TAU, n)
     veh = Vehicles(
         lane=np.array(lanes, int),
         s=np.array(ss),
@@ -92,6 +98,10 @@ def _spawn(
         lc_dur=np.ones(n),
         ident=np.arange(n),
         group=np.zeros(n, int),
+        lat=np.clip(lat_std * rng.standard_normal(n), -WANDER_MAX, WANDER_MAX),
+        lat_drive=wander_drive_std(lat_std, lat_tau) * rng.standard_normal(n),
+        lat_std=lat_std,
+        lat_tau=lat_tau,
     )
     return veh, cats, size
 

@@ -1,8 +1,18 @@
-"""Multi-modality of oracle futures: do the endpoints form separate groups?"""
+"""World statistics: multi-modality of oracle futures (do the endpoints form separate
+groups?) and how far the ground truth wanders from the lane centre lines.
+
+    python -m data.synthetic.stats --dataroot DIR [--split val]
+"""
 
 from __future__ import annotations
 
+import argparse
+import sys
+from pathlib import Path
+
 import numpy as np
+
+from data.synthetic.errors import WorldError
 
 
 def endpoint_groups(endpoints: np.ndarray, gap: float = 5.0, min_size: int = 1) -> int:
@@ -28,3 +38,71 @@ def multimodal_share(futures: np.ndarray, gap: float = 5.0, min_fraction: float 
         return 0.0
     min_size = max(1, int(np.ceil(min_fraction * futures.shape[1])))
     return float(np.mean([endpoint_groups(f[:, -1], gap, min_size) >= 2 for f in futures]))
+
+
+def lateral_offsets(dataroot: str | Path, split: str = "val", resolution: float = 0.1):
+    """|offset| [A * T] of every ground-truth future point of `split` from the nearest lane
+    or lane-connector centre line, measured through the devkit (PredictHelper for the
+    futures, NuScenesMap.discretize_lanes for the centre lines at `resolution` metres)."""
+    from nuscenes import NuScenes
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+    from nuscenes.map_expansion.map_api import NuScenesMap
+    from nuscenes.prediction import PredictHelper
+    from scipy.spatial import cKDTree
+
+    from data.synthetic.world import VERSION
+
+    root = Path(dataroot)
+    if not (root / VERSION / "scene.json").is_file():
+        raise WorldError(
+            f"{root}: no {VERSION}/scene.json; generate a world with "
+            f"python -m data.synthetic --out {root}"
+        )
+    try:
+        tokens = get_prediction_challenge_split(split, str(root))
+    except ValueError as e:
+        raise WorldError(f"bad split {split!r}: {e}") from None
+    if not tokens:
+        raise WorldError(f"{root}: the {split} split has no prediction targets")
+    helper = PredictHelper(NuScenes(VERSION, dataroot=str(root), verbose=False))
+    points: dict[str, list[np.ndarray]] = {}
+    for token in tokens:
+        instance, sample = token.split("_")
+        future = helper.get_future_for_agent(instance, sample, 6.0, in_agent_frame=False)
+        points.setdefault(helper.get_map_name_from_sample_token(sample), []).append(future)
+    out = []
+    for map_name, futures in sorted(points.items()):
+        nmap = NuScenesMap(str(root), map_name)
+        lanes = [r["token"] for r in nmap.lane + nmap.lane_connector]
+        centre = np.concatenate(
+            [np.asarray(p)[:, :2] for p in nmap.discretize_lanes(lanes, resolution).values()]
+        )
+        distance, _ = cKDTree(centre).query(np.concatenate(futures))
+        out.append(distance)
+    return np.concatenate(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m data.synthetic.stats",
+        description="How far the ground truth wanders from the lane centre lines.",
+    )
+    parser.add_argument("--dataroot", required=True, help="a synthetic (or real) nuScenes root")
+    parser.add_argument("--split", default="val", help="prediction split (default val)")
+    args = parser.parse_args(argv)
+    try:
+        offsets = lateral_offsets(args.dataroot, args.split)
+    except WorldError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    p50, p90 = np.percentile(offsets, [50, 90])
+    print(
+        f"{args.split}: |lateral offset| of the ground truth from the nearest lane centre "
+        f"(devkit map API), {len(offsets)} points: median {p50:.3f} m, p90 {p90:.3f} m, "
+        f"max {offsets.max():.3f} m"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -27,6 +27,15 @@ LANE_CHANGE_RATE = 0.08  # per second, on multi-lane roads
 SPEED_EVENT_RATE = 0.12  # per second: the driver picks a new target speed
 STOP_RELEASE_RATE = 0.7  # per second once stopped at a stop line (mean dwell ~1.4 s)
 MAX_DECEL = 8.0
+# Drivers wander within their lane, so a lane centre is a strong but not an exact prior,
+# as on real roads: the lateral offset from the centre line is an Ornstein-Uhlenbeck
+# process (per-vehicle std and correlation time, drawn at spawn) followed through a
+# first-order lag, which keeps the path smooth: a raw OU path is rough, and the heading
+# (the direction of motion) would jitter by several degrees.
+WANDER_STD = (0.1, 0.5)  # m, per-vehicle stationary std of the lateral offset
+WANDER_TAU = (3.0, 8.0)  # s, per-vehicle correlation time of the OU process
+WANDER_LAG = 1.0  # s, time constant of the lag
+WANDER_MAX = 1.0  # m: offsets are clipped here, so boxes stay well inside their lane
 
 
 @dataclass
@@ -49,6 +58,10 @@ class Vehicles:
     lc_dur: np.ndarray
     ident: np.ndarray  # int: which recorded vehicle this is (to ignore itself)
     group: np.ndarray  # int: vehicles only meet vehicles of the same group
+    lat: np.ndarray  # lateral offset from the lane centre (m, positive to the left)
+    lat_drive: np.ndarray  # the OU process the offset lags behind (m)
+    lat_std: np.ndarray  # the offset's stationary std (m)
+    lat_tau: np.ndarray  # the OU correlation time (s)
 
     def copy(self) -> Vehicles:
         return Vehicles(**{f.name: getattr(self, f.name).copy() for f in fields(self)})
@@ -58,7 +71,8 @@ class Vehicles:
 
 
 def positions(g: LaneGraph, veh: Vehicles) -> tuple[np.ndarray, np.ndarray]:
-    """xy [n, 2] and lane heading [n], blending lanes during a lane change."""
+    """xy [n, 2] and lane heading [n], blending lanes during a lane change, with each
+    vehicle's lateral wander (to the left of its lane heading)."""
     xy, yaw = g.pose(veh.lane, veh.s)
     changing = veh.lc_to >= 0
     if changing.any():
@@ -66,7 +80,24 @@ def positions(g: LaneGraph, veh: Vehicles) -> tuple[np.ndarray, np.ndarray]:
         w = (3 * w**2 - 2 * w**3)[:, None]
         xy2, _ = g.pose(veh.lc_to[changing], veh.s[changing])
         xy[changing] = (1 - w) * xy[changing] + w * xy2
-    return xy, yaw
+    normal = np.stack([-np.sin(yaw), np.cos(yaw)], axis=-1)
+    return xy + veh.lat[:, None] * normal, yaw
+
+
+def wander_drive_std(lat_std: np.ndarray, lat_tau: np.ndarray) -> np.ndarray:
+    """Std of the OU drive whose lagged output has std `lat_std`: a lag of time constant
+    WANDER_LAG keeps tau / (tau + lag) of an OU process's variance."""
+    return lat_std * np.sqrt((lat_tau + WANDER_LAG) / lat_tau)
+
+
+def wander(veh: Vehicles, noise: np.ndarray, dt: float = DT) -> None:
+    """One step of the lateral offsets: an exact OU step of the drive (noise: standard
+    normals), then the lag towards it."""
+    decay = np.exp(-dt / veh.lat_tau)
+    drive_std = wander_drive_std(veh.lat_std, veh.lat_tau)
+    veh.lat_drive = veh.lat_drive * decay + drive_std * np.sqrt(1.0 - decay**2) * noise
+    veh.lat = veh.lat + (veh.lat_drive - veh.lat) * (1.0 - np.exp(-dt / WANDER_LAG))
+    np.clip(veh.lat, -WANDER_MAX, WANDER_MAX, out=veh.lat)
 
 
 def _next2(g: LaneGraph, nxt: np.ndarray) -> np.ndarray:
@@ -157,6 +188,7 @@ def step(g: LaneGraph, veh: Vehicles, others: Occupancy, rng: np.random.Generato
     if n == 0:
         return
     u = rng.random((n, 6))
+    wander(veh, rng.standard_normal(n))
     L = g.length[veh.lane]
     on_road = ~g.is_connector[veh.lane]
     in_lc = veh.lc_to >= 0

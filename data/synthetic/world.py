@@ -23,7 +23,7 @@ from data.synthetic.tokens import TokenMaker
 # The devkit, shapely and the simulator are imported where used, so that bad input
 # fails in a fraction of a second (importing nuscenes takes seconds).
 
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "1.1"  # 1.1: lateral wander within the lane
 VERSION = "v1.0-trainval"
 SPLITS = ("train", "train_val", "val")
 ORACLE_SPLITS = ("train_val", "val")
