@@ -13,22 +13,31 @@ from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
 
 from data.batch import FUTURE_STEPS, random_batch
-from models.base import MemberModule
+from models.base import DECODERS, MemberModule
 from models.baselines import ConstantVelocity
 from models.errors import ModelError, NonFiniteLossError
-from models.laformer import EVENT_FEATURES, LAformerMember, route_events, vectors_on_paths
-from models.lapred import LaPredMember
-from models.layers import batched_kmeans, cluster_means, dense_by_batch
-from models.paths import decode_along
-from models.pgp import PGPMember, out_edge_table
+from models.laformer import LAformerMember
+from models.laformer_path import LAformerPathMember
+from models.lapred import LaPredMember, constant_velocity
+from models.lapred_path import LaPredPathMember
+from models.layers import batched_kmeans, cluster_means
+from models.pgp import PGPMember, TraversalAttention, out_edge_table, traverse, ward_ranks
+from models.pgp_path import PGPPathMember
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "model"
 
 # Small sizes keep every test in seconds; defaults are exercised by the config test.
+# Every family with its own xy decoder (the default) and with the lane-path ablation.
 SMALL = {
     "lapred": (LaPredMember, dict(hidden=16)),
-    "pgp": (PGPMember, dict(hidden=16, traversals_train=16, traversals_eval=24, kmeans_iters=3)),
+    "pgp": (PGPMember, dict(hidden=16, samples_train=16, samples_val=16, samples_eval=24)),
     "laformer": (LAformerMember, dict(hidden=16)),
+    "lapred-path": (LaPredPathMember, dict(hidden=16)),
+    "pgp-path": (
+        PGPPathMember,
+        dict(hidden=16, traversals_train=16, traversals_eval=24, kmeans_iters=3),
+    ),
+    "laformer-path": (LAformerPathMember, dict(hidden=16)),
 }
 FAMILIES = sorted(SMALL)
 
@@ -157,126 +166,62 @@ def test_checkpoint_round_trip_weights_only(name, tmp_path):
     assert dict(loaded.hparams) == dict(model.hparams)
 
 
-@pytest.mark.parametrize("name", ["lapred", "pgp", "laformer", "cv"])
-def test_config_instantiates_with_dropout_override(name):
-    cfg = OmegaConf.load(CONFIG_DIR / f"{name}.yaml")
-    assert cfg.name == name and int(cfg.max_epochs) >= 1
+def model_config(name: str):
+    """configs/model/<name>.yaml as composed under ``model`` (its interpolations need that)."""
+    return OmegaConf.create({"model": OmegaConf.load(CONFIG_DIR / f"{name}.yaml")}).model
+
+
+@pytest.mark.parametrize(
+    ("name", "decoder", "cls"),
+    [
+        ("lapred", "xy", LaPredMember),
+        ("lapred", "path", LaPredPathMember),
+        ("pgp", "xy", PGPMember),
+        ("pgp", "path", PGPPathMember),
+        ("laformer", "xy", LAformerMember),
+        ("laformer", "path", LAformerPathMember),
+        ("cv", "cv", ConstantVelocity),
+    ],
+)
+def test_config_instantiates_each_decoder_with_dropout_override(name, decoder, cls):
+    cfg = model_config(name)
+    assert cfg.name == name and cfg.decoder == ("cv" if name == "cv" else "xy")
+    cfg.decoder = decoder
+    assert int(cfg.max_epochs) >= 1  # resolves per decoder
     model = hydra.utils.instantiate(cfg.module, dropout=0.1)
-    assert isinstance(model, MemberModule)
+    assert type(model) is cls
     model.eval()
     out = model(random_batch(2, seed=6))
-    assert out.traj.shape[1] == cfg.module.num_modes
     if name != "cv":
-        assert model.dropout == 0.1
+        assert out.traj.shape[1] == cfg.module[decoder].num_modes == 10
+        assert model.hparams["decoder"] == decoder and model.dropout == 0.1
         assert any(isinstance(m, torch.nn.Dropout) for m in model.modules())
 
 
-# -- family specifics --------------------------------------------------------
+@pytest.mark.parametrize("name", ["lapred", "pgp", "laformer"])
+def test_unknown_decoder_is_one_line_naming_the_valid_ones(name):
+    cfg = model_config(name)
+    cfg.decoder = "nosuch"
+    build = hydra.utils.get_method(cfg.module._target_)
+    with pytest.raises(ModelError) as caught:
+        build(decoder="nosuch", xy=cfg.module.xy, path=cfg.module.path)
+    message = str(caught.value)
+    assert "\n" not in message and "'nosuch'" in message
+    assert all(decoder in message for decoder in DECODERS)
+    with pytest.raises(ModelError, match="decoder='xy' member"):
+        SMALL[name][0](decoder="path")
 
 
-def test_lapred_sample_without_candidates_stays_finite():
-    model = make("lapred")
+# -- the families' own xy decoders ------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["lapred", "lapred-path"])
+def test_lapred_sample_without_candidates_stays_finite(name):
+    model = make(name)
     batch = random_batch(3, seed=7)
     batch.cand_mask[1] = False
     losses = model.losses(batch, model(batch))
     assert all(torch.isfinite(v) for v in losses.values())
-
-
-def test_pgp_without_start_nodes_or_lanes_is_robust():
-    model = make("pgp").eval()
-    batch = random_batch(3, seed=8)
-    batch.lane_is_start[:] = False  # every sample falls back to its nearest node
-    out = model(batch)
-    assert torch.isfinite(out.traj).all()
-    torch.testing.assert_close(out.prob.sum(1), torch.ones(3))
-    start = model._start_nodes(batch, 5, None)
-    for b in range(3):  # the fallback start node belongs to the sample
-        assert (batch.lanes_batch[start[b]] == b).all()
-
-
-def test_pgp_policy_nll_matches_hand_computation():
-    model = make("pgp")
-    batch = random_batch(2, seed=9)
-    out = model(batch)
-    nll = model._policy_nll(batch, out)
-    expected = 0.0
-    for b in range(2):
-        nodes = torch.nonzero((batch.lanes_batch == b) & (batch.lane_visit >= 0)).squeeze(1)
-        nodes = nodes[batch.lane_visit[nodes].argsort()]
-        for i, j in zip(nodes[:-1].tolist(), nodes[1:].tolist()):
-            col = (out.edge_dest[i] == j).nonzero()[0, 0]
-            expected -= float(out.edge_log_prob[i, col])
-        expected -= float(out.edge_log_prob[nodes[-1], 0])  # goal at the last visited node
-    assert math.isclose(float(nll), expected / 2, rel_tol=1e-5)
-
-
-def test_pgp_untrained_decoder_keeps_the_current_speed_along_its_path():
-    model = make("pgp").eval()
-    last = model.decoder.net[-1]
-    with torch.no_grad():  # zero residuals: speed stays v_now, no lateral offset
-        last.weight.zero_()
-        last.bias.zero_()
-    batch = random_batch(2, seed=13)
-    speed = batch.hist[:, -1, 2]
-    # A left-turning arc of radius 30 m through the origin, heading +y there.
-    angle = torch.linspace(-0.5, 2.5, 200)
-    arc = torch.stack([30.0 * (angle.cos() - 1.0), 30.0 * angle.sin()], dim=-1)
-    paths = arc.expand(2, 3, -1, -1)
-    B, S, D = 2, 3, model.hparams["hidden"]
-    traj = model._decode(
-        batch,
-        torch.zeros(B, D),
-        torch.zeros(B, S, D),
-        torch.randn(B, S, model.latent_dim),
-        paths,
-        torch.zeros(B, S, model.decoder.net[0].in_features - 2 * D - model.latent_dim - 15),
-    )
-    t = torch.arange(1, FUTURE_STEPS + 1) * 0.5
-    centre = torch.tensor([-30.0, 0.0])
-    radius = (traj - centre).norm(dim=-1)
-    torch.testing.assert_close(radius, torch.full_like(radius, 30.0), rtol=0, atol=1e-3)
-    travelled = 30.0 * torch.atan2(traj[..., 1], traj[..., 0] + 30.0)  # arclength from origin
-    expected = (speed[:, None] * t).view(B, 1, -1).expand(B, S, -1)
-    torch.testing.assert_close(travelled, expected, rtol=0, atol=1e-3)
-
-
-def test_pgp_traversal_paths_follow_visited_nodes_in_order():
-    from models.pgp import traversal_paths
-
-    ys = torch.arange(20.0)
-    node0 = torch.stack([torch.zeros(20), ys - 5.0], -1)  # along +y, 5 m behind to 14 m
-    node1 = torch.stack([ys + 1.0, torch.full((20,), 14.0)], -1)  # then turning right
-    lanes = torch.stack([node0, node1, node0 + 100.0])
-    mask = torch.ones(3, 20, dtype=torch.bool)
-    mask[1, 10:] = False  # node 1 ends after 10 poses
-    visited = torch.tensor([[0, 1, -1], [1, -1, -1], [-1, -1, -1]])
-    paths, ends = traversal_paths(lanes, mask, visited)
-    assert paths.shape == (3, 60, 2)
-    torch.testing.assert_close(paths[0, :20], node0)
-    torch.testing.assert_close(paths[0, 20:30], node1[:10])
-    # Past the real poses, the last segment goes on in 1 m steps.
-    torch.testing.assert_close(paths[0, 30], torch.tensor([11.0, 14.0]))
-    assert abs(float(ends[0]) - (19.0 + 1.0 + 9.0)) < 1e-4
-    assert abs(float(ends[1]) - 9.0) < 1e-4
-    # An empty traversal gets the straight path along the heading through the origin.
-    assert float(ends[2]) == 0.0 and paths[2, :, 0].abs().max() == 0
-
-
-def test_pgp_leader_is_nearest_agent_ahead_on_the_path():
-    from models.paths import leader_along
-
-    path = torch.stack([torch.zeros(50), torch.linspace(-10.0, 80.0, 50)], -1).expand(2, -1, -1)
-    agents = torch.tensor(
-        [
-            [[0.5, 30.0], [0.0, -5.0], [6.0, 10.0], [0.0, 20.0]],  # 20 m ahead wins
-            [[0.0, -5.0], [6.0, 10.0], [0.0, 20.0], [0.0, 40.0]],
-        ]
-    )
-    valid = torch.tensor([[True, True, True, True], [True, True, False, True]])
-    index, present = leader_along(path, agents, valid)
-    assert index.tolist() == [3, 3] and present.tolist() == [True, True]
-    _, present = leader_along(path, agents, torch.zeros_like(valid))
-    assert present.tolist() == [False, False]
 
 
 def test_out_edge_table_lists_each_nodes_successors():
@@ -303,87 +248,160 @@ def test_batched_kmeans_recovers_separated_clusters():
         torch.testing.assert_close(means[b], found[b])
 
 
-def test_dense_by_batch_pads_in_order():
-    x = torch.tensor([1.0, 2.0, 3.0, 4.0])
-    dense, mask = dense_by_batch(x, torch.tensor([1, 0, 1, 1]), 3)
-    assert dense.tolist() == [[2.0, 0.0, 0.0], [1.0, 3.0, 4.0], [0.0, 0.0, 0.0]]
-    assert mask.sum(1).tolist() == [1, 3, 0]
+def test_lapred_untrained_heads_predict_the_constant_velocity_rollout():
+    """LaPred's heads regress residuals around the constant-velocity rollout: with the
+    heads' output layer at zero every mode is that rollout."""
+    model = make("lapred").eval()
+    with torch.no_grad():
+        model.heads.w2.zero_()
+        model.heads.b2.zero_()
+    batch = random_batch(3, seed=12)
+    out = model(batch)
+    expected = constant_velocity(batch).unsqueeze(1).expand_as(out.traj)
+    torch.testing.assert_close(out.traj, expected)
+    speed = batch.hist[:, -1, 2]
+    torch.testing.assert_close(out.traj[:, 0, -1, 1], speed * 6.0)
 
 
-def test_laformer_without_refinement_outputs_first_stage():
-    model = make("laformer", refine=False).eval()
-    out = model(random_batch(3, seed=10))
-    torch.testing.assert_close(out.traj, out.loc)
+def test_lapred_losses_follow_lapred():
+    """Regression on the mode with the closest endpoint; classification on the mode with
+    the least squared error; off-lane only when a mode is further from the labelled lane
+    than the ground truth."""
+    model = make("lapred")
+    batch = random_batch(4, seed=14)
+    out = model(batch)
+    gt = batch.gt
+    traj = gt.unsqueeze(1).repeat(1, 10, 1, 1)
+    traj[:, 1:] += 3.0  # every mode but 0 is 3 m off in x and y
+    out.traj = traj.requires_grad_()
+    terms = model.losses(batch, out)
+    assert float(terms["regression"]) == 0.0 and float(terms["offlane"]) == 0.0
+    # The labelled lane is the ground truth's own polyline: modes 2 m beside it are off it.
+    rows = torch.arange(4)
+    lane = torch.cat([gt, gt[:, -1:].expand(-1, batch.cand.shape[2] - FUTURE_STEPS, -1)], 1)
+    batch.cand[rows, batch.cand_label] = lane
+    batch.cand_mask[rows, batch.cand_label] = True
+    out.traj = (gt.unsqueeze(1) + torch.full_like(traj, 2.0)).requires_grad_()
+    assert float(model.losses(batch, out)["offlane"]) > 2.0
+
+
+def test_pgp_decodes_1000_samples_into_10_clusters_by_default():
+    model = PGPMember(hidden=8).eval()
+    assert model.hparams.samples_eval == 1000 and model.hparams.latent_dim == 5
+    seen = {}
+    original = model.out.forward
+
+    def spy(x):
+        seen["rows"] = x.shape[0]
+        return original(x)
+
+    model.out.forward = spy
+    out = model(random_batch(2, seed=15))
+    assert seen["rows"] == 2 * 1000 and out.traj.shape == (2, 10, FUTURE_STEPS, 2)
+    # Ranked by PGP's Ward ranking: probabilities 1 / rank, normalised, descending.
+    ranks = 1.0 / torch.arange(1, 11, dtype=torch.float32)
+    torch.testing.assert_close(out.prob, (ranks / ranks.sum()).expand(2, -1))
+    sized = PGPMember(hidden=8, probabilities="size").eval()(random_batch(2, seed=15))
+    assert (sized.prob[:, :-1] >= sized.prob[:, 1:]).all()
+
+
+def test_pgp_without_start_nodes_or_lanes_is_robust():
+    from models.pgp import start_nodes
+
+    model = make("pgp").eval()
+    batch = random_batch(3, seed=8)
+    batch.lane_is_start[:] = False  # every sample falls back to its nearest node
+    out = model(batch)
+    assert torch.isfinite(out.traj).all()
+    torch.testing.assert_close(out.prob.sum(1), torch.ones(3))
+    start = start_nodes(batch, 5, None)
+    for b in range(3):  # the fallback start node belongs to the sample
+        assert (batch.lanes_batch[start[b]] == b).all()
+
+
+def test_pgp_policy_nll_matches_hand_computation():
+    from models.pgp import policy_nll
+
+    model = make("pgp")
+    batch = random_batch(2, seed=9)
+    out = model(batch)
+    nll = policy_nll(batch, out.edge_log_prob, out.edge_dest)
+    expected = 0.0
+    for b in range(2):
+        nodes = torch.nonzero((batch.lanes_batch == b) & (batch.lane_visit >= 0)).squeeze(1)
+        nodes = nodes[batch.lane_visit[nodes].argsort()]
+        for i, j in zip(nodes[:-1].tolist(), nodes[1:].tolist()):
+            col = (out.edge_dest[i] == j).nonzero()[0, 0]
+            expected -= float(out.edge_log_prob[i, col])
+        expected -= float(out.edge_log_prob[nodes[-1], 0])  # goal at the last visited node
+    assert math.isclose(float(nll), expected / 2, rel_tol=1e-5)
+
+
+def test_pgp_ward_ranks_merge_the_closest_small_clusters_first():
+    # Two tight pairs far apart and one loner: the smaller of the closest pair is last.
+    centres = torch.tensor([[[0.0], [1.0], [100.0], [101.5], [50.0]]])
+    size = torch.tensor([[10, 3, 8, 9, 1]])
+    ranks = ward_ranks(size, centres)
+    assert sorted(ranks[0].tolist()) == [1, 2, 3, 4, 5]
+    assert ranks[0, 1] == 5  # (0, 1) merge first (Ward 10*3/13 * 1); 1 is the smaller
+    assert ranks[0, 2] == 4  # then (2, 3): 8*9/17 * 1.5
+
+
+def test_pgp_traversal_keys_identify_distinct_traversals():
+    g = torch.Generator().manual_seed(0)
+    src = torch.tensor([0, 0, 1, 2, 3, 3])
+    dst = torch.tensor([1, 2, 3, 3, 4, 0])
+    _, dest = out_edge_table(src, dst, 5)
+    log_prob = torch.log_softmax(torch.randn(5, dest.shape[1], generator=g), -1)
+    log_prob = log_prob.masked_fill((dest < 0) & (torch.arange(dest.shape[1]) > 0), -1e9)
+    start = torch.zeros(2, 300, dtype=torch.long)
+    start[1] = 2
+    visited, key = traverse(start, log_prob, dest, 4, g)
+    flat, keys = visited.flatten(0, 1), key.flatten()
+    for k in keys.unique():
+        same = flat[keys == k]
+        assert (same == same[0]).all()  # one key, one traversal
+    assert len(keys.unique()) == len(torch.unique(flat, dim=0))
+    step = dest[visited[..., :-1].clamp(min=0)]  # consecutive nodes are graph edges
+    nxt = visited[..., 1:]
+    ok = (nxt < 0) | (step == nxt.unsqueeze(-1)).any(-1)
+    assert ok.all()
+
+
+def test_pgp_traversal_attention_equals_attention_over_the_traversal():
+    torch.manual_seed(1)
+    attention = TraversalAttention(8, 4, 0.0)
+    nodes, target = torch.randn(6, 8), torch.randn(2, 8)
+    visited = torch.tensor([[0, 2, -1, -1], [3, 4, 5, 1], [-1, -1, -1, -1]])
+    owner = torch.tensor([0, 1, 1])
+    out = attention(nodes, target, visited, owner)
+    for u in range(2):
+        idx = visited[u][visited[u] >= 0]
+        along = nodes[idx] + attention.position.weight[: len(idx)]
+        score = attention.k(along) @ attention.q(target[owner[u]]) / 8**0.5
+        expected = torch.softmax(score, 0) @ attention.v(along)
+        torch.testing.assert_close(out[u], expected)
+    assert out[2].abs().max() == 0  # an empty traversal has no context
+
+
+def test_laformer_dense_lane_scores_are_per_step_distributions():
+    model = make("laformer").eval()
+    batch = random_batch(3, seed=16)
+    out = model(batch)
+    prob = out.lane_log_prob.exp()  # [B, T, V]
+    assert prob.shape[:2] == (3, FUTURE_STEPS)
+    torch.testing.assert_close(prob.sum(-1), torch.ones(3, FUTURE_STEPS))
+    assert (prob * ~out.lane_mask.unsqueeze(1)).max() < 1e-6  # padding gets nothing
     assert (out.scale > 0).all()
 
 
-def test_laformer_untrained_decoder_drives_at_constant_speed_along_each_route():
-    # With the decoder's output layer at zero every mode keeps the current speed along
-    # its route: the modes are speed profiles along lane paths, not free xy.
+def test_laformer_without_refinement_outputs_the_first_stage():
     model = make("laformer", refine=False).eval()
-    torch.nn.init.zeros_(model.dec_out.weight)
-    torch.nn.init.zeros_(model.dec_out.bias)
-    batch = random_batch(3, seed=13)
-    out = model(batch)
-    speed = batch.hist[:, -1, 2]
-    t = torch.arange(1, FUTURE_STEPS + 1) * 0.5
-    for b in range(3):
-        for c in torch.nonzero(out.usable[b]).flatten().tolist():
-            expected = decode_along(out.paths[b, c], speed[b] * t, torch.zeros(FUTURE_STEPS))
-            for j in range(model.modes_per_route):
-                torch.testing.assert_close(out.pair_loc[b, c, j], expected, rtol=1e-4, atol=1e-3)
-    assert not out.usable[~batch.cand_mask & (torch.arange(15) > 0)].any()
-
-
-def test_laformer_vectors_on_paths_need_position_and_heading():
-    path = torch.stack([torch.zeros(50), torch.linspace(-20.0, 80.0, 50)], -1)[None]
-    centres = torch.tensor([[[0.5, 10.0], [0.0, 20.0], [0.0, 30.0], [3.5, 10.0], [0.0, 40.0]]])
-    yaws = torch.tensor([[0.1, math.pi, math.pi / 2, 0.0, 0.0]])
-    mask = torch.tensor([[True, True, True, True, False]])
-    on, s = vectors_on_paths(path, centres, yaws, mask, radius=1.5)
-    # Along it; heading the other way; crossing it; the next lane over; padding.
-    assert on.tolist() == [[True, False, False, False, False]]
-    assert abs(float(s[0, 0]) - 30.0) < 1.5  # arclength from the path's start at y = -20
-
-
-def test_laformer_route_events_find_the_branching_junction_and_stop_line():
-    y = torch.linspace(-20.0, 80.0, 50)
-    straight = torch.stack([torch.zeros(50), y], -1)
-    turn = torch.stack([torch.where(y > 30.0, -(y - 30.0), torch.zeros(50)), y.clamp(max=30.0)], -1)
-    paths = straight[None]
-    others = torch.stack([straight, turn])[None]
-    others_mask = torch.tensor([[False, True]])  # itself (masked) and the turning route
-    s = torch.tensor([[35.0, 65.0, 10.0]])  # arclengths from the start (target at 20)
-    junction = torch.tensor([[False, True, True]])  # the one behind the target is ignored
-    stop = torch.tensor([[True, False, False]])
-    events = route_events(paths, others, others_mask, junction, s, stop, s, radius=1.5)
-    assert events.shape == (1, EVENT_FEATURES)
-    present, dist = events[0, ::2], events[0, 1::2] * 20.0
-    assert present.tolist() == [1.0, 1.0, 1.0]
-    assert 30.0 <= float(dist[0]) <= 34.0  # the routes part just after y = 30
-    assert abs(float(dist[1]) - 45.0) < 1e-3 and abs(float(dist[2]) - 15.0) < 1e-3
-    none = route_events(
-        paths,
-        others,
-        torch.zeros(1, 2, dtype=torch.bool),
-        junction,
-        s,
-        torch.zeros(1, 3, dtype=torch.bool),
-        s,
-        radius=1.5,
-    )
-    assert none[0, 0] == 0 and none[0, 4] == 0
-
-
-def test_laformer_sample_without_candidates_decodes_straight_ahead():
-    model = make("laformer")
-    batch = random_batch(3, seed=7)
-    batch.cand_mask[1] = False
-    out = model(batch)
-    assert out.usable[1].tolist() == [True] + [False] * 14
-    assert out.traj[1, :, :, 0].abs().max() < 5.0  # the straight path is the y axis
-    losses = model.losses(batch, out)
-    assert all(torch.isfinite(v) for v in losses.values())
+    out = model(random_batch(3, seed=10))
+    torch.testing.assert_close(out.traj, out.loc)
+    refined = make("laformer").eval()
+    out = refined(random_batch(3, seed=10))
+    assert not torch.allclose(out.traj, out.loc)  # the second stage moves the modes
 
 
 # -- constant velocity ---------------------------------------------------------
@@ -417,8 +435,12 @@ def test_constant_velocity_validates_without_training(tmp_path):
 
 
 def test_bad_options_raise_model_error():
+    with pytest.raises(ModelError, match="samples_train"):
+        PGPMember(num_modes=10, samples_train=5)
+    with pytest.raises(ModelError, match="probabilities"):
+        PGPMember(probabilities="magic")
     with pytest.raises(ModelError, match="traversals_train"):
-        PGPMember(num_modes=10, traversals_train=5)
+        PGPPathMember(num_modes=10, traversals_train=5)
     with pytest.raises(ModelError, match="one mode"):
         ConstantVelocity(num_modes=3)
     with pytest.raises(ModelError, match="speed_from"):
