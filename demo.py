@@ -16,7 +16,6 @@ import json
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 FAMILIES = "lapred,laformer,pgp"
@@ -78,36 +77,48 @@ def evaluate(
     timings[key] = run(title, "evaluate.py", *overrides, "force=true", f"paths.root={root}")
 
 
-def train_sweep(root: Path, tag: str, *overrides: str) -> list[str]:
-    """One `train.py -m` multirun with its own Hydra sweep folder. No loader workers: the
-    training process builds each sample once and reuses it for every epoch and member of
-    its multirun (data.dataset), which a worker process would not share."""
-    return [
-        "train.py",
-        "-m",
-        *overrides,
-        f"paths.root={root}",
-        "data.num_workers=0",
-        f"hydra.sweep.dir={root}/hydra/demo-{tag}",
-    ]
+def member_overrides(root: Path, decoder: str, model: str, seed: int, variant: str) -> list[str]:
+    """train.py overrides of one member. No loader workers: the training process builds
+    each sample once and reuses it for every epoch and every member it trains
+    (data.dataset), which a worker process would not share."""
+    overrides = [f"model={model}", f"seed={seed}", f"variant={variant}", f"paths.root={root}"]
+    if model != "cv":
+        overrides.append(f"model.decoder={decoder}")
+    return [*overrides, "data.num_workers=0", *TRAIN_SETTINGS]
+
+
+# Validation while fitting only picks the best checkpoint: a quarter of train_val does.
+TRAIN_SETTINGS = ["trainer.limit_val_batches=0.25"]
+
+
+def member_lanes(root: Path, seeds: int, decoder: str) -> list[list[list[str]]]:
+    """The cv floor, the members of 4x_mixed (every family x seed) and one MC-dropout
+    variant per family, as two lanes of about equal work (lists of train.py overrides)."""
+    lanes: list[list[list[str]]] = [[], [member_overrides(root, decoder, "cv", 0, "deterministic")]]
+    for seed in range(seeds):
+        for model in FAMILIES.split(","):
+            lanes[seed % 2].append(member_overrides(root, decoder, model, seed, "deterministic"))
+    for model, lane in (("lapred", 0), ("laformer", 0), ("pgp", 1)):
+        lanes[lane].append(member_overrides(root, decoder, model, 0, "dropout"))
+    return lanes
 
 
 def run_lanes(title: str, lanes: list[list[list[str]]]) -> float:
-    """Run each lane's commands one after another, the lanes side by side (one torch
-    thread each: two threads in one process thrash on a shared 2-core machine)."""
+    """Train each lane's members one after another in one process (python demo.py
+    --train-lane ...: imports and built samples are paid once per lane), the lanes side
+    by side with one torch thread each (two threads in one process thrash on a shared
+    2-core machine)."""
     print(f"\n=== {title} ===", flush=True)
+    for lane in lanes:
+        for overrides in lane:
+            print(f"$ python train.py {' '.join(overrides)}", flush=True)
     start = time.perf_counter()
-
-    def run_lane(commands: list[list[str]]) -> int:
-        for args in commands:
-            print(f"$ python {' '.join(args)}", flush=True)
-            code = subprocess.call([sys.executable, *args])
-            if code != 0:
-                return code
-        return 0
-
-    with ThreadPoolExecutor(len(lanes)) as pool:
-        codes = list(pool.map(run_lane, lanes))
+    processes = [
+        subprocess.Popen([sys.executable, __file__, "--train-lane", json.dumps(lane)])
+        for lane in lanes
+        if lane
+    ]
+    codes = [process.wait() for process in processes]
     failed = [code for code in codes if code != 0]
     if failed:
         print(f"demo: step '{title}' failed (exit {failed[0]}); see the message above.")
@@ -117,26 +128,17 @@ def run_lanes(title: str, lanes: list[list[list[str]]]) -> float:
     return seconds
 
 
-def member_lanes(root: Path, seeds: int, decoder: str) -> list[list[list[str]]]:
-    """The members of 4x_mixed (every family x seeds) and one MC-dropout variant per
-    family, in two lanes of about equal work: a lane is a list of train.py multiruns."""
-    tag = "" if decoder == "xy" else f"-{decoder}"
-    family = [f"model.decoder={decoder}"]
-    halves = [",".join(str(s) for s in range(seeds)[i::2]) for i in range(2)]
-    lanes: list[list[list[str]]] = [[], []]
-    for i, half in enumerate(halves):
-        if half:
-            lanes[i].append(
-                train_sweep(root, f"members{i}{tag}", f"model={FAMILIES}", f"seed={half}", *family)
-            )
-    dropout = ("lapred,laformer", "pgp")
-    for i, models in enumerate(dropout):
-        lanes[i].append(
-            train_sweep(
-                root, f"dropout{i}{tag}", f"model={models}", "variant=dropout", "seed=0", *family
-            )
-        )
-    return lanes
+def train_lane(members: list[list[str]]) -> None:
+    """What ``train.py <overrides>`` does, for each member of the lane, in this process."""
+    from hydra import compose, initialize_config_dir
+
+    from cli import one_line_errors
+    from train import train_member
+
+    configs = str(Path(__file__).resolve().parent / "configs")
+    with one_line_errors("train.py"), initialize_config_dir(configs, version_base="1.3"):
+        for overrides in members:
+            train_member(compose("train", overrides=overrides))
 
 
 def main() -> None:
@@ -150,7 +152,11 @@ def main() -> None:
         help="members' decoder: each family's own (xy) or the lane-path ablation (path; "
         "use its own --root, e.g. artifacts-path)",
     )
+    parser.add_argument("--train-lane", help=argparse.SUPPRESS)  # internal: see run_lanes
     args = parser.parse_args()
+    if args.train_lane:
+        train_lane(json.loads(args.train_lane))
+        return
     root = Path(args.root)
     world = root / "worlds" / "demo-seed0"
     common = [f"paths.root={root}"]
@@ -174,9 +180,8 @@ def main() -> None:
     timings["preprocess"] = run(
         "Preprocess train, train_val, val", "-m", "data.preprocess", *common
     )
-    timings["train cv"] = run("Constant-velocity floor", "train.py", "model=cv", "seed=0", *common)
     timings["train members"] = run_lanes(
-        f"Train 4x_mixed members and MC-dropout variants (decoder={args.decoder})",
+        f"Train the cv floor, the 4x_mixed members and MC-dropout variants (decoder={args.decoder})",
         member_lanes(root, args.seeds, args.decoder),
     )
     timings["members report"] = run(

@@ -166,7 +166,11 @@ class LAformerMember(MemberModule):
         self.scene = SceneEncoder(D, dropout)
         # Dense lane-aware scoring: per vector, T logits from [target, vector, the vector
         # after attending to the agents].
-        self.lane_att = CrossAttention(D, dropout)
+        # Each vector attends to the target's own encoding (LAformer's dense-label cross
+        # attention); with that single key the softmax is 1 and the update is the
+        # target's projected value, added to every vector before a LayerNorm.
+        self.lane_att_value = nn.Linear(D, D)
+        self.lane_att_norm = nn.LayerNorm(D)
         self.dense_hidden = MLP(3 * D, D, D, dropout)
         self.dense_out = nn.Linear(4 * D, T)
         # The top-k vectors of every step (with their log-scores) -> the target's context.
@@ -178,7 +182,7 @@ class LAformerMember(MemberModule):
         self.dec_drop = maybe_dropout(dropout)
         self.loc = Head(D, D, 2, dropout)
         self.scale = Head(D, D, 2, dropout)
-        self.pi = Head(2 * D, D, 1, dropout)
+        self.pi = Head(3 * D + 2 * T, D, 1, dropout)
         if refine:
             self.traj_embed = MLP(2, D, D)
             self.traj_embed2 = MLP(D, D, D)
@@ -189,7 +193,7 @@ class LAformerMember(MemberModule):
     def _dense_lane_scores(self, local, target, lanes, lane_mask):
         """Per-step log-probabilities over the lane vectors [B, T, V]."""
         B, V, D = lanes.shape
-        attended = self.lane_att(lanes, local.unsqueeze(1), lane_mask.new_ones(B, 1))
+        attended = self.lane_att_norm(lanes + self.lane_att_value(local).unsqueeze(1))
         features = torch.cat([target.unsqueeze(1).expand(B, V, D), lanes, attended], dim=-1)
         logits = self.dense_out(torch.cat([features, self.dense_hidden(features)], dim=-1))
         logits = logits.transpose(1, 2).masked_fill(~lane_mask.unsqueeze(1), NEG_INF)
@@ -207,6 +211,26 @@ class LAformerMember(MemberModule):
         tokens = self.topk_proj(torch.cat([picked, score.flatten(1).unsqueeze(-1)], dim=-1))
         return self.aggregate(target.unsqueeze(1), tokens, valid).squeeze(1)
 
+    @staticmethod
+    def _lane_agreement(batch, keep, traj, lane_log_prob, lane_mask) -> torch.Tensor:
+        """[B, F, 2T]: per mode and step, the dense log-score of the lane vector nearest
+        the mode's position (/5, floored at -10) and that vector's distance (/5 m, capped
+        at 10 m); zeros for a sample without lane vectors."""
+        B, Fm, T, _ = traj.shape
+        centres, _ = to_dense_batch(
+            batch.vec[keep][:, :, :2].mean(1), batch.vec_batch[keep], batch_size=B
+        )
+        if centres.shape[1] == 0:
+            return traj.new_zeros(B, Fm, 2 * T)
+        gap = torch.cdist(traj.reshape(B, Fm * T, 2), centres)
+        gap = gap.masked_fill(~lane_mask.unsqueeze(1), float("inf"))
+        dist, nearest = gap.min(-1)  # [B, F * T]
+        score = lane_log_prob.gather(2, nearest.view(B, Fm, T).transpose(1, 2))  # [B, T, F]
+        has = lane_mask.any(1).view(B, 1, 1)
+        score = (score.transpose(1, 2).clamp(min=-10.0) / 5.0) * has
+        dist = (dist.view(B, Fm, T).clamp(max=10.0) / 5.0) * has
+        return torch.cat([score, dist], dim=-1)
+
     def forward(self, batch: SceneBatch) -> LAformerOutput:
         h = self.hparams
         B, Fm, T = batch.size, self.num_modes, FUTURE_STEPS
@@ -218,7 +242,6 @@ class LAformerMember(MemberModule):
             [target, self._lane_context(target, lanes, lane_mask, lane_log_prob)], -1
         )
         modes = self.mode_proj(context).view(B, Fm, D)
-        mode_logits = self.pi(torch.cat([local.unsqueeze(1).expand(B, Fm, D), modes], -1))
 
         generator = None
         if not self.training:  # repeatable evaluation: MC passes then differ only by dropout
@@ -231,13 +254,14 @@ class LAformerMember(MemberModule):
         loc = (self.loc(out) * POSITION_SCALE).view(B, Fm, T, 2)
         scale = (F.elu(self.scale(out)) + 1.0 + h.min_scale).view(B, Fm, T, 2)
 
-        traj = loc
+        traj, summary = loc, out[:, -1]
         if h.refine:  # second stage: encode the whole trajectory, past and predicted
             past = (batch.hist[..., :2] * batch.hist_mask.unsqueeze(-1)).repeat_interleave(Fm, 0)
             full = torch.cat([past, loc.reshape(B * Fm, T, 2)], dim=1) / POSITION_SCALE
             embed = self.traj_embed(full)
             embed = self.traj_embed2(embed) + embed
             stage_two, _ = self.refine_gru(embed)
+            summary = stage_two[:, -1]
             delta_in = torch.cat(
                 [
                     out,
@@ -248,6 +272,13 @@ class LAformerMember(MemberModule):
                 dim=-1,
             )
             traj = loc + (self.delta(delta_in) * POSITION_SCALE).view(B, Fm, T, 2)
+        # Mode scores from [local, mode embedding] (LAformer), the last state of the GRU
+        # that encoded the mode's trajectory (the refinement's, when it runs) and how the
+        # dense lane scores rate the mode: at every step, the score of the lane vector
+        # nearest the mode, and how near it is.
+        agreement = self._lane_agreement(batch, keep, traj.detach(), lane_log_prob, lane_mask)
+        score_in = [local.unsqueeze(1).expand(B, Fm, D), modes, summary.view(B, Fm, D), agreement]
+        mode_logits = self.pi(torch.cat(score_in, dim=-1))
         return LAformerOutput(
             traj=traj,
             prob=torch.softmax(mode_logits.squeeze(-1), dim=-1),

@@ -167,26 +167,28 @@ def batched_kmeans(
     centres from the assignment so that gradients flow through the member points.
     """
     with torch.no_grad():
-        B, S, _ = points.shape
+        B, S, D = points.shape
         k = min(k, S)
-        batch_idx = torch.arange(B, device=points.device)
+        rows = torch.arange(B, device=points.device)
         centres = [points[:, 0]]
         nearest = torch.cdist(points, centres[0].unsqueeze(1)).squeeze(-1)
         for _ in range(1, k):
-            far = nearest.argmax(dim=1)
-            centres.append(points[batch_idx, far])
+            centres.append(points[rows, nearest.argmax(dim=1)])
             step = torch.cdist(points, centres[-1].unsqueeze(1)).squeeze(-1)
             nearest = torch.minimum(nearest, step)
         c = torch.stack(centres, dim=1)  # [B, k, D]
-        for _ in range(iters):
+        ones = points.new_ones(B, S)
+        previous = None
+        for done in range(iters + 1):
             assign = torch.cdist(points, c).argmin(dim=-1)
-            one_hot = torch.nn.functional.one_hot(assign, k).to(points.dtype)  # [B, S, k]
-            size = one_hot.sum(dim=1)
-            sums = torch.einsum("bsk,bsd->bkd", one_hot, points)
+            size = points.new_zeros(B, k).scatter_add_(1, assign, ones)
+            if done == iters or (previous is not None and torch.equal(assign, previous)):
+                break  # converged: the centres would not move again
+            previous = assign
+            index = assign.unsqueeze(-1).expand(-1, -1, D)
+            sums = points.new_zeros(B, k, D).scatter_add_(1, index, points)
             c = torch.where(size.unsqueeze(-1) > 0, sums / size.clamp(min=1).unsqueeze(-1), c)
-        assign = torch.cdist(points, c).argmin(dim=-1)
-        size = torch.nn.functional.one_hot(assign, k).sum(dim=1)
-    return assign, size, c
+    return assign, size.long(), c
 
 
 def cluster_means(points: torch.Tensor, assign: torch.Tensor, k: int) -> torch.Tensor:

@@ -325,15 +325,15 @@ class PGPMember(MemberModule):
         decoder: str = "xy",
         num_modes: int = 10,
         hidden: int = 32,
-        lr: float = 3e-3,
+        lr: float = 6e-3,
         weight_decay: float = 0.0,
         dropout: float = 0.0,
         gat_layers: int = 2,
-        lane_stride: int = 2,
+        lane_stride: int = 4,
         latent_dim: int = 5,
         decoder_hidden: int = 128,
         max_traversal: int = 8,
-        samples_train: int = 64,
+        samples_train: int = 32,
         samples_val: int = 200,
         samples_eval: int = 1000,
         kmeans_iters: int = 10,
@@ -371,8 +371,9 @@ class PGPMember(MemberModule):
         return h.samples_val if self.validating else h.samples_eval
 
     def _aggregate_distinct(self, nodes, target, visited, key) -> torch.Tensor:
-        """Context [B * S, D] of traversals visited [B, S, L]: sampled traversals repeat a
-        lot (a few routes per target), so each distinct one (key [B, S]) is aggregated once."""
+        """(Context [U, D] of the distinct traversals, inverse [B * S] into them) for the
+        traversals visited [B, S, L]: sampled traversals repeat a lot (a few routes per
+        target), so each distinct one (key [B, S]) is aggregated once."""
         B, S, L = visited.shape
         if (nodes.shape[0] + 1) * self.policy_width**L >= 2**62:  # keys may overflow
             owner = torch.arange(B, device=visited.device).view(B, 1, 1).expand(B, S, 1)
@@ -384,7 +385,20 @@ class PGPMember(MemberModule):
         first = first.scatter_reduce(0, inverse, torch.arange(B * S, device=key.device), "amin")
         owner = first // S
         distinct = visited.flatten(0, 1)[first]
-        return self.aggregate(nodes, target, distinct, owner)[inverse]
+        return self.aggregate(nodes, target, distinct, owner), inverse
+
+    def _decode(self, target, context, inverse, z) -> torch.Tensor:
+        """The LVM decoder on [target, traversal context, z] per sample -> [B * S, T * 2].
+
+        Its first layer is linear, so it is applied to the target once per target and to
+        the context once per distinct traversal (context [U, D], inverse [B * S] into it),
+        then summed per sample with the z term: the same layer, without repeating its
+        inputs 1000 times."""
+        D, S = target.shape[1], z.shape[0] // target.shape[0]
+        w_target, w_context, w_z = self.hidden.weight.split([D, D, z.shape[1]], dim=1)
+        pre = (target @ w_target.T).repeat_interleave(S, 0) + (context @ w_context.T)[inverse]
+        hidden = F.leaky_relu(pre + z @ w_z.T + self.hidden.bias)
+        return self.out(self.dec_drop(hidden)) * POSITION_SCALE
 
     def forward(self, batch: SceneBatch) -> PGPOutput:
         h = self.hparams
@@ -398,12 +412,9 @@ class PGPMember(MemberModule):
         visited, key = traverse(
             start_nodes(batch, S, generator), log_prob, dest, h.max_traversal, generator
         )
-        context = self._aggregate_distinct(nodes, target, visited, key)
+        context, inverse = self._aggregate_distinct(nodes, target, visited, key)
         z = torch.randn(B * S, h.latent_dim, generator=generator, device=target.device)
-        hidden = F.leaky_relu(
-            self.hidden(torch.cat([target.repeat_interleave(S, 0), context, z], -1))
-        )
-        samples = self.out(self.dec_drop(hidden)).view(B, S, T * 2) * POSITION_SCALE
+        samples = self._decode(target, context, inverse, z).view(B, S, T * 2)
 
         K = self.num_modes
         coarse = samples.detach().view(B, S, T, 2)[:, :, h.kmeans_stride - 1 :: h.kmeans_stride]
@@ -413,9 +424,9 @@ class PGPMember(MemberModule):
             nearest = torch.cdist(centres, coarse.flatten(2)).argmin(-1)  # [B, K]
             fallback = samples.gather(1, nearest.unsqueeze(-1).expand(-1, -1, T * 2))
             modes = torch.where((size > 0).unsqueeze(-1), modes, fallback)
-        if h.probabilities == "rank":
+        if h.probabilities == "rank" and not self.training:
             score = 1.0 / ward_ranks(size, centres).to(samples.dtype)
-        else:
+        else:  # cluster sizes (while training no loss term reads the probabilities)
             score = size.to(samples.dtype)
         prob = (score / score.sum(1, keepdim=True)).clamp_min(MIN_MASS)
         order = prob.argsort(dim=1, descending=True, stable=True)

@@ -275,7 +275,8 @@ def test_lapred_losses_follow_lapred():
     traj[:, 1:] += 3.0  # every mode but 0 is 3 m off in x and y
     out.traj = traj.requires_grad_()
     terms = model.losses(batch, out)
-    assert float(terms["regression"]) == 0.0 and float(terms["offlane"]) == 0.0
+    assert float(terms["regression"].detach()) == 0.0
+    assert float(terms["offlane"].detach()) == 0.0
     # The labelled lane is the ground truth's own polyline: modes 2 m beside it are off it.
     rows = torch.arange(4)
     lane = torch.cat([gt, gt[:, -1:].expand(-1, batch.cand.shape[2] - FUTURE_STEPS, -1)], 1)
@@ -382,6 +383,31 @@ def test_pgp_traversal_attention_equals_attention_over_the_traversal():
         expected = torch.softmax(score, 0) @ attention.v(along)
         torch.testing.assert_close(out[u], expected)
     assert out[2].abs().max() == 0  # an empty traversal has no context
+
+
+def test_pgp_decoder_is_an_mlp_on_target_context_and_z():
+    """The factorised first layer equals PGP's MLP on the concatenation [target, context, z]."""
+    model = make("pgp")
+    target, context = torch.randn(2, 16), torch.randn(5, 16)
+    inverse, z = torch.tensor([0, 4, 4, 1, 2, 3]), torch.randn(6, 5)
+    joint = torch.cat([target.repeat_interleave(3, 0), context[inverse], z], dim=-1)
+    expected = model.out(torch.nn.functional.leaky_relu(model.hidden(joint))) * 10.0
+    torch.testing.assert_close(model._decode(target, context, inverse, z), expected)
+
+
+def test_laformer_lane_agreement_reads_the_dense_score_of_the_nearest_vector():
+    batch = random_batch(1, seed=17)
+    keep = torch.ones(batch.vec.shape[0], dtype=torch.bool)
+    centres = batch.vec[:, :, :2].mean(1)
+    V = centres.shape[0]
+    log_prob = torch.log_softmax(torch.randn(1, FUTURE_STEPS, V), -1)
+    traj = centres[torch.arange(FUTURE_STEPS) % V].view(1, 1, FUTURE_STEPS, 2)  # on vectors
+    features = LAformerMember._lane_agreement(
+        batch, keep, traj, log_prob, torch.ones(1, V, dtype=torch.bool)
+    )
+    expected = log_prob[0, torch.arange(FUTURE_STEPS), torch.arange(FUTURE_STEPS) % V]
+    torch.testing.assert_close(features[0, 0, :FUTURE_STEPS], expected.clamp(min=-10) / 5)
+    assert features[0, 0, FUTURE_STEPS:].abs().max() < 1e-5  # distance 0: on the vector
 
 
 def test_laformer_dense_lane_scores_are_per_step_distributions():

@@ -340,3 +340,43 @@ def test_ensure_world_reuses_matching_and_refuses_other(tmp_path, tiny_world):
     made = ensure_world(tmp_path / "new", "tiny", 3, oracle_futures=4)
     assert json.loads((made / "world.json").read_text())["seed"] == 3
     assert np.load(made / "oracle" / "val.npz")["futures"].shape[1] == 4
+
+
+def test_vehicles_wander_within_their_lane_with_the_set_std_and_correlation():
+    """The lateral offset process: stationary std = the vehicle's std, correlation of
+    seconds, smooth (the lag), clipped inside the lane."""
+    from data.synthetic.traffic import DT, WANDER_MAX, Vehicles, wander, wander_drive_std
+
+    n = 400
+    rng = np.random.default_rng(0)
+    std = np.full(n, 0.3)
+    tau = np.full(n, 4.0)
+    fields = {f: np.zeros(n) for f in Vehicles.__dataclass_fields__}
+    veh = Vehicles(**fields)
+    veh.lat_std, veh.lat_tau = std, tau
+    veh.lat_drive = wander_drive_std(std, tau) * rng.standard_normal(n)
+    veh.lat = veh.lat_drive.copy()
+    for _ in range(300):  # burn in 30 s
+        wander(veh, rng.standard_normal(n))
+    track = []
+    for _ in range(600):  # 60 s
+        wander(veh, rng.standard_normal(n))
+        track.append(veh.lat.copy())
+    track = np.array(track)  # [steps, n]
+    assert abs(track.std() - 0.3) < 0.03
+    assert np.abs(track).max() <= WANDER_MAX
+    lag = int(round(4.0 / DT))
+    x = track - track.mean(0)
+    corr = (x[:-lag] * x[lag:]).mean() / x.var()
+    assert 0.25 < corr < 0.6  # about exp(-1) after one correlation time
+    # Smooth: the lateral speed stays a fraction of a metre per second.
+    assert np.abs(np.diff(track, axis=0) / DT).std() < 0.3
+
+
+def test_ground_truth_wanders_tenths_of_a_metre_from_the_lane_centre(tiny_world):
+    from data.synthetic.stats import lateral_offsets, main
+
+    offsets = lateral_offsets(tiny_world, "val")
+    assert len(offsets) == 24 * 12
+    assert 0.1 <= float(np.median(offsets)) <= 0.5
+    assert main(["--dataroot", str(tiny_world / "missing")]) == 2

@@ -44,7 +44,13 @@ def test_member_is_written_with_proposals(root, family):
     member = _train(root, f"model={family}", "seed=0")
     assert member == root / "members" / family / "deterministic" / "seed=0"
     info = yaml.safe_load((member / "member.yaml").read_text())
-    assert info["member"] == {"model": family, "variant": "deterministic", "seed": 0}
+    decoder = "cv" if family == "cv" else "xy"  # each family's own decoder by default
+    assert info["member"] == {
+        "model": family,
+        "decoder": decoder,
+        "variant": "deterministic",
+        "seed": 0,
+    }
     assert len(info["data_hash"]) >= 8 and info["checkpoint_sha256"]
     for name in ("best.ckpt", "last.ckpt"):
         assert (member / "checkpoints" / name).exists()
@@ -84,6 +90,34 @@ def test_cv_member_matches_devkit_constant_velocity(root):
         errors.append(np.abs(traj[0, 0] - expected).max())
     # Annotation noise enters the velocity estimate identically; only float32 rounding remains.
     assert max(errors) < 0.05
+
+
+def test_path_ablation_is_a_member_of_its_own_that_says_so(tmp_path):
+    member = _train(tmp_path, "model=laformer", "model.decoder=path", "seed=0")
+    info = yaml.safe_load((member / "member.yaml").read_text())
+    assert info["member"]["decoder"] == "path"
+    assert info["config"]["model"]["decoder"] == "path"
+    proposals = load_proposals(member / "proposals" / "val.npz")
+    assert proposals.traj.shape[2:] == (10, 12, 2)
+    checkpoint = torch.load(member / "checkpoints" / "best.ckpt", weights_only=True)
+    assert checkpoint["hyper_parameters"]["decoder"] == "path"
+    # The same member with the default decoder is another config, not silently reused.
+    from cli import UsageError
+
+    with pytest.raises(UsageError, match="model.decoder"):
+        _train(tmp_path, "model=laformer", "seed=0")
+
+
+def test_unknown_decoder_is_one_line_naming_the_valid_ones_and_writes_nothing(tmp_path):
+    result = run_cli(
+        "train.py", f"paths.root={tmp_path}", "model=pgp", "model.decoder=nosuch", "seed=0"
+    )
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    assert "'nosuch'" in lines[0] and "xy" in lines[0] and "path" in lines[0]
+    assert not (tmp_path / "members").exists() and not (tmp_path / "cache").exists()
+    assert not (tmp_path / "worlds").exists()
 
 
 def test_complete_member_is_skipped(root, capsys):

@@ -1,16 +1,16 @@
 name: lapred         # used in member paths
 decoder: xy          # xy: LaPred's own K mode heads of xy; path: the lane-path ablation
-epochs: {xy: 8, path: 12}  # training length per decoder on the demo world, CPU
+epochs: {xy: 16, path: 12}  # training length per decoder on the demo world, CPU
 max_epochs: ${model.epochs.${model.decoder}}
 module:
   _target_: models.lapred.build
   decoder: ${model.decoder}
   xy:                  # models.lapred.LaPredMember
     num_modes: 10
-    hidden: 64
+    hidden: 32           # half the width runs twice the epochs in the same time, and does better
     lr: 3.0e-3
     weight_decay: 0.0
-    lane_stride: 2       # conv stride over the 50 candidate points before the LSTM
+    lane_stride: 4       # conv stride over the 50 candidate points before the LSTM
     w_regression: 1.0    # winner-takes-all smooth L1 (the mode with the closest endpoint)
     w_mode: 1.0          # mode classification (CE on the least squared error mode)
     w_lane: 0.3          # lane classification (lane attention on cand_label)

@@ -8,14 +8,14 @@ module:
   xy:                    # models.pgp.PGPMember
     num_modes: 10        # K: k-means clusters = modes
     hidden: 32
-    lr: 3.0e-3
+    lr: 6.0e-3
     weight_decay: 0.0
     gat_layers: 2        # graph attention layers over successor + proximal edges
     lane_stride: 4       # GRU over every 4th lane pose
     latent_dim: 5        # z ~ N(0, I), as in PGP
     decoder_hidden: 128
     max_traversal: 8     # nodes per sampled traversal (PGP: 15 on nuScenes)
-    samples_train: 64    # traversal + z samples per target while training
+    samples_train: 32    # traversal + z samples per target while training
     samples_val: 200     # ... in validation while fitting (only picks the best checkpoint)
     samples_eval: 1000   # ... for proposals and test (PGP: 1000)
     kmeans_iters: 10
