@@ -88,7 +88,7 @@ def member_overrides(root: Path, decoder: str, model: str, seed: int, variant: s
 
 
 # Validation while fitting only picks the best checkpoint: a quarter of train_val does.
-TRAIN_SETTINGS = ["trainer.limit_val_batches=0.25"]
+TRAIN_SETTINGS = ["++trainer.limit_val_batches=0.25"]
 
 
 def member_lanes(root: Path, seeds: int, decoder: str) -> list[list[list[str]]]:

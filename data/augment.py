@@ -13,6 +13,8 @@ single-threaded work is cheap.
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch.utils.data import Dataset, Sampler
 
@@ -51,14 +53,21 @@ class RandomFlip(Dataset):
     def __init__(self, dataset: Dataset, prob: float):
         self.dataset = dataset
         self.prob = float(prob)
+        # A sample's mirror never changes: made once, then handed out as shallow copies
+        # (flipping costs about a millisecond, as much as a training step spends on it).
+        self._mirrored: dict[int, object] = {}
 
     def __len__(self) -> int:
         return len(self.dataset)
 
     def __getitem__(self, key):
         index, flip = key if isinstance(key, tuple) else (key, False)
-        data = self.dataset[index]
-        return flip_sample(data) if flip else data
+        if not flip:
+            return self.dataset[index]
+        mirrored = self._mirrored.get(index)
+        if mirrored is None:
+            mirrored = self._mirrored[index] = flip_sample(self.dataset[index])
+        return copy.copy(mirrored)
 
 
 class EpochSampler(Sampler):

@@ -263,26 +263,28 @@ class TraversalAttention(nn.Module):
         self.position = nn.Embedding(length, D)
         self.drop = maybe_dropout(dropout)
 
-    def forward(self, nodes, target, visited, owner) -> torch.Tensor:
-        """Traversals visited [U, L] (node ids, -1 = none) of samples owner [U] -> context
-        [U, D] (zeros for an empty traversal).
+    def forward(self, nodes, target, visited, owner, node_owner) -> torch.Tensor:
+        """Traversals visited [U, L] (node ids, -1 = none) of samples owner [U], over
+        nodes [Nl, D] of samples node_owner [Nl] -> context [U, D] (zeros for an empty
+        traversal).
 
-        The projections are linear, so keys and values are projected once per node and
-        per position rather than once per (traversal, position)."""
+        The projections are linear and a node only ever appears in its own sample's
+        traversals, so every node's key score and value are computed once, not once per
+        (traversal, position); positions add their own key score and value."""
         valid = visited >= 0
         if nodes.shape[0] == 0:
             return target.new_zeros(visited.shape[0], target.shape[1])
         L, scale = visited.shape[1], nodes.shape[1] ** -0.5
         position = self.position.weight[:L]
-        query = self.q(target)[owner]  # [U, D]
-        node_k, node_v = self.k(nodes), self.v(nodes)
-        pos_k = position @ self.k.weight.T  # the bias is in node_k already
-        pos_v = position @ self.v.weight.T
+        query = self.q(target)  # [B, D]
+        node_score = (self.k(nodes) * query[node_owner]).sum(-1)  # [Nl]
+        pos_score = query @ (position @ self.k.weight.T).T  # [B, L]; k's bias is in node_score
         index = visited.clamp(min=0)
-        score = (node_k[index] * query.unsqueeze(1)).sum(-1) + query @ pos_k.T
-        weight = torch.softmax((score * scale).masked_fill(~valid, NEG_INF), dim=-1)
+        score = (node_score[index] + pos_score[owner]) * scale
+        weight = torch.softmax(score.masked_fill(~valid, NEG_INF), dim=-1)
         weight = self.drop(weight) * valid.any(-1, keepdim=True)
-        return torch.einsum("ul,uld->ud", weight, node_v[index]) + weight @ pos_v
+        values = self.v(nodes)[index]  # [U, L, D]
+        return torch.einsum("ul,uld->ud", weight, values) + weight @ (position @ self.v.weight.T)
 
 
 # -- clustering --------------------------------------------------------------------------
@@ -385,7 +387,7 @@ class PGPMember(MemberModule):
         first = first.scatter_reduce(0, inverse, torch.arange(B * S, device=key.device), "amin")
         owner = first // S
         distinct = visited.flatten(0, 1)[first]
-        return self.aggregate(nodes, target, distinct, owner), inverse
+        return self.aggregate(nodes, target, distinct, owner, self._node_owner), inverse
 
     def _decode(self, target, context, inverse, z) -> torch.Tensor:
         """The LVM decoder on [target, traversal context, z] per sample -> [B * S, T * 2].
@@ -408,7 +410,7 @@ class PGPMember(MemberModule):
             generator = torch.Generator(device=batch.hist.device).manual_seed(h.eval_seed)
         target, nodes = self.graph(batch)
         log_prob, dest = self.policy(batch, nodes, target)
-        self.policy_width = dest.shape[1]
+        self.policy_width, self._node_owner = dest.shape[1], batch.lanes_batch
         visited, key = traverse(
             start_nodes(batch, S, generator), log_prob, dest, h.max_traversal, generator
         )

@@ -373,9 +373,10 @@ def test_pgp_traversal_attention_equals_attention_over_the_traversal():
     torch.manual_seed(1)
     attention = TraversalAttention(8, 4, 0.0)
     nodes, target = torch.randn(6, 8), torch.randn(2, 8)
+    node_owner = torch.tensor([0, 1, 0, 1, 1, 1])  # nodes 0 and 2 are sample 0's
     visited = torch.tensor([[0, 2, -1, -1], [3, 4, 5, 1], [-1, -1, -1, -1]])
     owner = torch.tensor([0, 1, 1])
-    out = attention(nodes, target, visited, owner)
+    out = attention(nodes, target, visited, owner, node_owner)
     for u in range(2):
         idx = visited[u][visited[u] >= 0]
         along = nodes[idx] + attention.position.weight[: len(idx)]
