@@ -150,7 +150,7 @@ def main() -> None:
         choices=("xy", "path"),
         default="xy",
         help="members' decoder: each family's own (xy) or the lane-path ablation (path; "
-        "use its own --root, e.g. artifacts-path)",
+        "use its own --root, e.g. artifacts/path)",
     )
     parser.add_argument("--train-lane", help=argparse.SUPPRESS)  # internal: see run_lanes
     args = parser.parse_args()

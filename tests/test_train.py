@@ -250,3 +250,20 @@ def test_multirun_through_the_submitit_launcher(tmp_path):
         member = tmp_path / "members" / "cv" / "deterministic" / f"seed={seed}"
         assert load_proposals(member / "proposals" / "val.npz").traj.shape[-1] == 2
     assert list((tmp_path / "sweep" / ".submitit").glob("*/*_result.pkl"))  # submitit ran them
+
+
+def test_demo_trains_every_member_once_in_two_lanes(tmp_path):
+    import demo
+
+    lanes = demo.member_lanes(tmp_path, 4, "path")
+    assert len(lanes) == 2
+    members = [
+        tuple(o for o in m if o.split("=")[0] in ("model", "seed", "variant"))
+        for m in lanes[0] + lanes[1]
+    ]
+    assert len(members) == len(set(members)) == 1 + 12 + 3  # cv, 4 seeds x 3 families, dropout
+    for lane in lanes:
+        for overrides in lane:
+            assert f"paths.root={tmp_path}" in overrides and "data.num_workers=0" in overrides
+            assert ("model.decoder=path" in overrides) != ("model=cv" in overrides)
+    assert abs(len(lanes[0]) - len(lanes[1])) <= 1
