@@ -137,7 +137,7 @@ def main() -> None:
         ],
     )
     timings["members report"] = run(
-        "Members: quality and disagreement", "-m", "ensemble.member_report", "--root", str(root)
+        "Members: quality and disagreement", "-m", "experiments.member_report", "--root", str(root)
     )
     results = root / "results"
     evaluate(

@@ -16,23 +16,97 @@ import json
 import shutil
 import subprocess
 import time
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
-import hydra
 import lightning as L
 import torch
 import yaml
-from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from hydra.core.config_store import ConfigStore
+from lightning.fabric.utilities.exceptions import MisconfigurationException
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint, ProgressBar
 from lightning.pytorch.loggers import TensorBoardLogger
-from omegaconf import DictConfig, OmegaConf
-from tqdm import tqdm
+from omegaconf import MISSING, DictConfig, OmegaConf
 
-from cli import UsageError, exit_on_bad_arguments, one_line_errors
-from data.cache import sha256_file
+from common.entry import program
+from common.errors import SettingError, UsageError
+from common.progress import LOG_INTERVAL_S, on_terminal, progress_bar
+from common.settings import PathsConfig, build, check_settings, setting, typed
+from data.cache.format import sha256_file
+from data.config import DataConfig
+from data.devkit import SPLITS
 from data.frames import local_to_global
 
 MEMBER_FILE = "member.yaml"
+
+
+# -- the config schema (configs/train.yaml and its groups) --------------------------------
+@dataclass
+class VariantConfig:
+    """configs/variant/*.yaml: how a member is trained and sampled."""
+
+    name: str = MISSING
+    dropout: float = setting(0.0, ge=0, lt=1)
+    passes: int = setting(1, ge=1)  # MC-dropout passes at prediction
+
+
+@dataclass
+class TrainerConfig:
+    """configs/trainer/*.yaml: Lightning Trainer arguments (max_epochs is the model's)."""
+
+    accelerator: str = "cpu"
+    devices: Any = 1  # a count, -1 (all), "auto" or a list of device ids
+    num_nodes: int = setting(1, ge=1)
+    strategy: str = "auto"
+    precision: str = "32-true"
+    deterministic: Any = True  # true, false or "warn"
+    gradient_clip_val: float | None = setting(1.0, ge=0)
+    log_every_n_steps: int = setting(10, ge=1)
+    enable_progress_bar: bool = True
+
+
+@dataclass
+class ModelConfig:
+    """What train.py needs of configs/model/*.yaml (a family may add its own keys)."""
+
+    name: str = MISSING
+    max_epochs: int = setting(MISSING, ge=1)
+    module: dict[str, Any] = MISSING
+
+
+@dataclass
+class ModuleConfig:
+    """The options every member family shares (``models.base.MemberModule``); None: absent."""
+
+    num_modes: int | None = setting(None, ge=1)
+    lr: float | None = setting(None, gt=0)
+    weight_decay: float | None = setting(None, ge=0)
+    hidden: int | None = setting(None, ge=1)
+
+
+@dataclass
+class TrainConfig:
+    """configs/train.yaml."""
+
+    seed: int = setting(
+        MISSING, ge=0, help="one seed makes one member, e.g. python train.py model=pgp seed=3"
+    )
+    data: DataConfig = MISSING
+    model: Any = MISSING  # checked as ModelConfig / ModuleConfig: families add their own keys
+    variant: VariantConfig = MISSING
+    trainer: TrainerConfig = MISSING
+    force: bool = False
+    threads: int | None = setting(1, ge=1)
+    predict_splits: list[str] = setting(["val", "train_val"], choices=SPLITS, each=True)
+    monitor: str = "val/minADE_5"
+    extra_callbacks: list[Any] = field(default_factory=list)
+    paths: PathsConfig = field(default_factory=PathsConfig)
+    member_dir: str = MISSING
+
+
+ConfigStore.instance().store(name="train_schema", node=TrainConfig)
 
 
 class EpochSeed(Callback):
@@ -47,6 +121,42 @@ class EpochSeed(Callback):
 
     def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         L.seed_everything(self.seed * 100_003 + trainer.current_epoch, workers=True, verbose=False)
+
+
+class LogLines(ProgressBar):
+    """Lightning's progress off a terminal: a line every LOG_INTERVAL_S seconds and one per
+    epoch, instead of a bar redrawn at every step (which floods CI and SLURM logs)."""
+
+    def __init__(self, interval: float = LOG_INTERVAL_S) -> None:
+        super().__init__()
+        self.interval = interval
+        self.enabled = True
+        self._last = 0.0
+
+    def disable(self) -> None:
+        self.enabled = False
+
+    def enable(self) -> None:
+        self.enabled = True
+
+    def _line(self, trainer, pl_module, text: str, force: bool = False) -> None:
+        now = time.monotonic()
+        if not self.enabled or not (force or now - self._last >= self.interval):
+            return
+        self._last = now
+        shown = {
+            k: f"{v:.4g}" if isinstance(v, float) else v
+            for k, v in self.get_metrics(trainer, pl_module).items()
+            if k != "v_num"
+        }
+        metrics = ", ".join(f"{k} {v}" for k, v in shown.items())
+        print(f"epoch {trainer.current_epoch + 1}/{trainer.max_epochs}: {text} {metrics}".rstrip())
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        self._line(trainer, pl_module, f"train batch {batch_idx + 1}/{self.total_train_batches}")
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        self._line(trainer, pl_module, "done", force=True)
 
 
 class Throughput(Callback):
@@ -114,16 +224,12 @@ def config_changes(member_dir: Path, cfg: DictConfig) -> list[str]:
 
 
 def check_config(cfg: DictConfig) -> None:
-    if OmegaConf.is_missing(cfg, "seed"):
-        raise UsageError(
-            "seed is required: one seed makes one member, e.g. python train.py model=pgp seed=3"
-        )
-    if not isinstance(cfg.seed, int) or cfg.seed < 0:
-        raise UsageError(f"seed must be a non-negative integer, got {cfg.seed!r}")
-    if cfg.variant.passes < 1:
-        raise UsageError(f"variant.passes must be >= 1, got {cfg.variant.passes}")
+    """Types and ranges of every setting (TrainConfig, ModelConfig, ModuleConfig), one line."""
+    check_settings(cfg, TrainConfig)
+    typed(cfg.model, ModelConfig, "model.")
+    typed(cfg.model.module, ModuleConfig, "model.module.")
     if cfg.variant.name == "deterministic" and cfg.variant.passes != 1:
-        raise UsageError(
+        raise SettingError(
             "a deterministic member predicts one pass: set variant=dropout for MC-dropout passes"
         )
 
@@ -152,17 +258,29 @@ def build_trainer(
         save_on_train_epoch_end=True,
     )
     callbacks = [checkpoint, latest, EpochSeed(cfg.seed), throughput]
-    callbacks += [hydra.utils.instantiate(extra) for extra in cfg.extra_callbacks]
+    callbacks += [
+        build(extra, f"extra_callbacks[{i}]") for i, extra in enumerate(cfg.extra_callbacks)
+    ]
+    if cfg.trainer.enable_progress_bar and not on_terminal():
+        callbacks.append(LogLines())  # replaces Lightning's bar (see LogLines)
     trainer_args = OmegaConf.to_container(cfg.trainer, resolve=True)
     if not model.automatic_optimization:  # e.g. the cv floor: nothing to clip
         trainer_args.pop("gradient_clip_val", None)
-    trainer = L.Trainer(
-        **trainer_args,
-        max_epochs=cfg.model.max_epochs,
-        default_root_dir=str(member_dir),
-        logger=TensorBoardLogger(str(member_dir), name="tb", version="", default_hp_metric=False),
-        callbacks=callbacks,
-    )
+    try:
+        trainer = L.Trainer(
+            **trainer_args,
+            max_epochs=cfg.model.max_epochs,
+            default_root_dir=str(member_dir),
+            logger=TensorBoardLogger(
+                str(member_dir), name="tb", version="", default_hp_metric=False
+            ),
+            callbacks=callbacks,
+        )
+    except (MisconfigurationException, TypeError, ValueError) as error:  # Lightning refusing
+        # a trainer.* value or combination (its constructor only checks its arguments)
+        raise SettingError(
+            f"bad trainer setting: {' '.join(str(error).split())} (fix the trainer.* overrides)"
+        ) from error
     return trainer, checkpoint
 
 
@@ -172,7 +290,8 @@ def predict_split(model, datamodule, split: str, passes: int, seed: int, device:
     torch.manual_seed(seed)  # MC-dropout passes are reproducible too
     model.eval().to(device)
     tokens, trajs, probs = [], [], []
-    for batch in tqdm(datamodule.predict_dataloader(split), desc=f"proposals {split}", leave=False):
+    batches = datamodule.predict_dataloader(split)
+    for batch in progress_bar(batches, desc=f"proposals {split}", leave=False):
         batch = batch.to(device)
         traj, prob = model.predict_proposals(batch, passes=passes)  # [B,P,N,T,2], [B,P,N]
         trajs.append(local_to_global(traj.double(), batch.pose.double()).float().cpu())
@@ -211,12 +330,12 @@ def train_member(cfg: DictConfig) -> Path:
         shutil.rmtree(member_dir)
     member_dir.mkdir(parents=True, exist_ok=True)
 
-    if cfg.get("threads"):
-        torch.set_num_threads(int(cfg.threads))
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
-    datamodule = hydra.utils.instantiate(cfg.data)
+    datamodule = build(cfg.data, "data")
     datamodule.prepare_data()
-    model = hydra.utils.instantiate(cfg.model.module, dropout=cfg.variant.dropout)
+    model = build(cfg.model.module, "model.module", dropout=cfg.variant.dropout)
 
     throughput = Throughput()
     trainer, checkpoint = build_trainer(cfg, member_dir, throughput, model)
@@ -258,8 +377,8 @@ def train_member(cfg: DictConfig) -> Path:
         meta = {
             "model": cfg.model.name,
             "variant": cfg.variant.name,
-            "seed": int(cfg.seed),
-            "passes": int(cfg.variant.passes),
+            "seed": cfg.seed,
+            "passes": cfg.variant.passes,
             "data_hash": datamodule.cache_hash,
             "checkpoint_sha256": checkpoint_sha,
             "split": split,
@@ -271,7 +390,7 @@ def train_member(cfg: DictConfig) -> Path:
     write_member_file(
         member_dir,
         {
-            "member": {"model": cfg.model.name, "variant": cfg.variant.name, "seed": int(cfg.seed)},
+            "member": {"model": cfg.model.name, "variant": cfg.variant.name, "seed": cfg.seed},
             "git_commit": git_commit(),
             "data_hash": datamodule.cache_hash,
             "checkpoint_sha256": checkpoint_sha,
@@ -289,12 +408,7 @@ def train_member(cfg: DictConfig) -> Path:
     return member_dir
 
 
-@hydra.main(config_path="configs", config_name="train", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    with one_line_errors("train.py"):
-        train_member(cfg)
-
+main = program("train.py", config_name="train")(train_member)
 
 if __name__ == "__main__":
-    exit_on_bad_arguments("train.py", Path(__file__).parent / "configs")
     main()

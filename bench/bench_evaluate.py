@@ -38,13 +38,13 @@ def run_benchmark(
 ) -> dict:
     """Median wall time of ``python evaluate.py ensemble=<ensemble>`` over ``repeats`` runs.
 
-    With ``fabricate_agents`` the members are fabricated (ensemble.fabricate) into a temp
+    With ``fabricate_agents`` the members are fabricated (tests/fixtures/ensemble.py) into a temp
     root; otherwise ``root`` (default ``artifacts``) must hold the trained members.
     """
     scratch = None
     if fabricate_agents:
         sys.path.insert(0, str(REPO))
-        from ensemble.fabricate import fabricate_world
+        from tests.fixtures.ensemble import fabricate_world
 
         scratch = Path(tempfile.mkdtemp(prefix="bench-evaluate-"))
         fabricate_world(scratch, agents=int(fabricate_agents), seeds=4)

@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from data.cache import DevkitContext
+from data.cache.workers import DevkitContext
 from data.datamodule import NuScenesDataModule
 from data.devkit import SPLITS, check_dataroot
 from data.errors import DataError

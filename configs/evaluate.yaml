@@ -1,6 +1,8 @@
 # python evaluate.py [ensemble=<name>] [experiment=table1|table2|proposal_sweep] [k=[1,5,10]] ...
 # Reads members' proposal files and the split's targets; never runs a network.
+# Schema (types, ranges): experiments/config.py EvaluateConfig.
 defaults:
+  - evaluate_schema
   - ensemble: 4x_mixed
   - experiment: table1
   - _self_

@@ -1,5 +1,7 @@
 # python -m data.preprocess [data=synthetic|nuscenes] [data.dataroot=...] [splits=[val]]
+# Schema (types, ranges): data/preprocess.py PreprocessConfig.
 defaults:
+  - preprocess_schema
   - data: synthetic
   - _self_
 

@@ -1,5 +1,7 @@
 # python train.py model=<lapred|pgp|laformer|cv> seed=<int> [variant=dropout] [trainer=gpu|ddp]
+# Schema (types, ranges): train.py TrainConfig; data/config.py DataConfig.
 defaults:
+  - train_schema
   - data: synthetic
   - model: lapred
   - variant: deterministic

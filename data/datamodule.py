@@ -1,8 +1,8 @@
 """The shared LightningDataModule: any nuScenes dataroot (real or synthetic) -> SceneBatch.
 
-train = ``train``, validation = ``train_val``, test = ``val`` (the leaderboard
-split). ``prepare_data`` (rank 0 only, under Lightning) generates a missing
-synthetic world and builds the caches; ``setup`` on every rank loads them.
+train = ``train``, validation = ``train_val``, test = ``val`` (the leaderboard split).
+``prepare_data`` (rank 0 only, under Lightning) generates a missing synthetic world and
+builds or repairs the caches; ``setup`` on every rank loads them, checking every file once.
 """
 
 from __future__ import annotations
@@ -18,26 +18,19 @@ from torch.utils.data import DataLoader
 
 from data import devkit
 from data.augment import EpochSampler, RandomFlip
-from data.cache import DevkitContext, bad_maps, build_split, cache_key, verify_split
+from data.cache.build import build_split
+from data.cache.format import cache_key
+from data.cache.maps import read_maps
+from data.cache.verify import load_split
+from data.cache.workers import DevkitContext
+from data.config import SampleSettings
 from data.dataset import CachedSplit, collate_scenes
 from data.errors import DataError
-from data.features import SampleSettings
+from data.lane_graph import MapTable
 
 log = logging.getLogger(__name__)
 
 STAGE_SPLITS = {"train": "train", "val": "train_val", "test": "val"}
-
-
-def _plain(value):
-    """OmegaConf containers -> plain dicts/lists (Hydra passes DictConfig)."""
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(value, DictConfig | ListConfig):
-            return OmegaConf.to_container(value, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    return value
 
 
 def freeze_inherited_heap(_worker_id: int) -> None:
@@ -47,6 +40,8 @@ def freeze_inherited_heap(_worker_id: int) -> None:
 
 
 class NuScenesDataModule(L.LightningDataModule):
+    """Settings as in configs/data/*.yaml (their ranges: ``data.config.DataConfig``)."""
+
     def __init__(
         self,
         dataroot: str,
@@ -64,20 +59,21 @@ class NuScenesDataModule(L.LightningDataModule):
         progress: bool = True,
     ):
         super().__init__()
-        self.dataroot = Path(str(dataroot)).expanduser()
+        self.dataroot = Path(dataroot).expanduser()
         self.version = version
-        self.cache_root = Path(str(cache_root)).expanduser()
-        self.batch_size = int(batch_size)  # global: divided by the world size under DDP
-        self.num_workers = int(num_workers)
-        self.preprocess_workers = int(preprocess_workers)
-        self.flip_prob = float(flip_prob)
-        self.skip_errors = bool(skip_errors)
-        self.synthetic = _plain(synthetic)
-        self.settings = SampleSettings(**(_plain(sample) or {}))
-        self.shard_size = int(shard_size)
-        self.pin_memory = bool(pin_memory)
-        self.progress = bool(progress)
+        self.cache_root = Path(cache_root).expanduser()
+        self.batch_size = batch_size  # global: divided by the world size under DDP
+        self.num_workers = num_workers
+        self.preprocess_workers = preprocess_workers
+        self.flip_prob = flip_prob
+        self.skip_errors = skip_errors
+        self.synthetic = synthetic
+        self.settings = SampleSettings(**(sample or {}))
+        self.shard_size = shard_size
+        self.pin_memory = pin_memory
+        self.progress = progress
         self._key: str | None = None
+        self._maps: dict[str, MapTable] | None = None
         self._datasets: dict[str, CachedSplit] = {}
 
     # -- where things are --------------------------------------------------------
@@ -170,12 +166,24 @@ class NuScenesDataModule(L.LightningDataModule):
             self.dataset(STAGE_SPLITS[s])
 
     def dataset(self, split: str) -> CachedSplit:
+        """The split's samples; a missing or corrupt cache file is rebuilt (with a warning)."""
         if split not in self._datasets:
-            _, bad, targets_ok = verify_split(self.split_dir(split))
-            if bad or not targets_ok or bad_maps(self.key_dir):
-                # missing or corrupt: (re)build, with a warning per file
-                self.build_cache(split)
-            self._datasets[split] = CachedSplit(self.split_dir(split))
+            state = load_split(self.split_dir(split))
+            if not state.complete or self._maps is None:
+                maps, bad = read_maps(self.key_dir)
+                if not state.complete or bad:
+                    self.build_cache(split)
+                    state = load_split(self.split_dir(split))
+                    maps, bad = read_maps(self.key_dir)
+                if not state.complete or bad:
+                    raise DataError(
+                        f"cache {self.split_dir(split)} changed while it was loaded: rerun "
+                        "python -m data.preprocess"
+                    )
+                self._maps = maps
+            self._datasets[split] = CachedSplit(
+                self.split_dir(split), state.manifest, state.shards, self._maps
+            )
         return self._datasets[split]
 
     # -- loaders -----------------------------------------------------------------

@@ -2,42 +2,38 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
+import numpy as np
 from torch.utils.data import Dataset
 from torch_geometric.data import Batch
 
 from data.batch import SceneBatch
-from data.cache import load_maps, load_verified_npz, unpack_record
-from data.errors import DataError
-from data.features import SampleSettings
+from data.cache.format import unpack_record
+from data.config import SampleSettings
+from data.lane_graph import MapTable
 from data.scene import record_to_hetero
 
 
 class CachedSplit(Dataset):
-    """All shards of one split, checksum-verified and held in memory (compact arrays)."""
+    """All shards of one split held in memory (compact arrays), as ``verify.load_split``
+    read and checked them; samples are decoded on access."""
 
-    def __init__(self, split_dir: Path):
+    def __init__(
+        self,
+        split_dir: Path,
+        manifest: dict,
+        shards: list[dict[str, np.ndarray]],
+        maps: dict[str, MapTable],
+    ):
         self.split_dir = Path(split_dir)
-        mpath = self.split_dir / "manifest.json"
-        if not mpath.is_file():
-            raise DataError(f"{mpath} is missing: run python -m data.preprocess to build the cache")
-        self.manifest = json.loads(mpath.read_text())
-        self.settings = SampleSettings(**self.manifest["settings"])
-        self.maps = load_maps(self.split_dir.parent)
-        self.shards: list[dict] = []
-        self.index: list[tuple[int, int]] = []
-        for entry in self.manifest["shards"]:
-            arrays = load_verified_npz(self.split_dir / entry["file"], entry["sha256"])
-            if arrays is None:
-                raise DataError(
-                    f"cache shard {self.split_dir / entry['file']} failed its checksum: "
-                    "rerun preprocessing (prepare_data rebuilds it)"
-                )
-            k = len(self.shards)
-            self.shards.append(arrays)
-            self.index += [(k, i) for i in range(entry["count"])]
+        self.manifest = manifest
+        self.settings = SampleSettings(**manifest["settings"])
+        self.maps = maps
+        self.shards = shards
+        self.index: list[tuple[int, int]] = [
+            (k, i) for k, entry in enumerate(manifest["shards"]) for i in range(entry["count"])
+        ]
 
     def __len__(self) -> int:
         return len(self.index)

@@ -32,12 +32,6 @@ TABLES = (
     "map",
 )
 SPLITS = ("train", "train_val", "val")
-KNOWN_MAPS = (
-    "singapore-onenorth",
-    "singapore-hollandvillage",
-    "singapore-queenstown",
-    "boston-seaport",
-)
 
 
 def prediction_scenes_path(dataroot: Path) -> Path:
@@ -98,13 +92,13 @@ def load_nuscenes(dataroot: Path, version: str):
 
 def load_map(dataroot: Path, map_name: str):
     """The devkit's NuScenesMap for one location."""
-    from nuscenes.map_expansion.map_api import NuScenesMap
+    from nuscenes.map_expansion.map_api import NuScenesMap, locations
 
     path = map_expansion_path(dataroot, map_name)
-    if map_name not in KNOWN_MAPS:
+    if map_name not in locations:  # the devkit's own list of maps
         raise DataError(
             f"map name {map_name!r} (log.location in {Path(dataroot)}) is rejected by the devkit: "
-            f"it must be one of {', '.join(KNOWN_MAPS)}"
+            f"it must be one of {', '.join(locations)}"
         )
     if not path.is_file():
         raise DataError(

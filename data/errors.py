@@ -1,13 +1,11 @@
-"""Project error types for the data pipeline.
-
-Every message is one line that names the path or field at fault and says what to
-do; CLIs print it and exit non-zero instead of showing a stack trace.
-"""
+"""The data pipeline's errors: one line naming the path or field at fault and the fix."""
 
 from __future__ import annotations
 
+from common.errors import MbrmError
 
-class DataError(Exception):
+
+class DataError(MbrmError):
     """Bad input: a dataroot, table, map, split or cache the pipeline cannot use."""
 
 

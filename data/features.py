@@ -13,8 +13,6 @@ positive to the left), so a horizontal flip negates them.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import numpy as np
 
 from data.batch import (
@@ -26,59 +24,18 @@ from data.batch import (
     FUTURE_STEPS,
     HISTORY_STEPS,
 )
+from data.config import SampleSettings
 from data.errors import SampleError
+from data.frames import global_to_local, local_to_global
 from data.lane_graph import MapTable, wrap_angle
 
 STEP_SECONDS = 0.5
-
-
-@dataclass(frozen=True)
-class SampleSettings:
-    """Every setting that changes a sample (all of them enter the cache key)."""
-
-    extent: tuple[float, float, float, float] = (-50.0, 50.0, -20.0, 80.0)  # xmin xmax ymin ymax
-    lane_resolution: float = 1.0  # m between lane poses
-    proximal_radius: float = 4.0
-    proximal_yaw: float = float(np.pi / 4)
-    start_radius: float = 4.0  # a start node has a pose this close to the target ...
-    start_yaw: float = float(np.pi / 4)  # ... heading within this of the target's
-    visit_radius: float = 4.0  # a future step visits the nearest node within this
-    agent_lane_radius: float = 3.0  # agent-lane edge when a pose is this close to the agent
-    cand_forward: float = 80.0
-    cand_backward: float = 20.0
-    cand_agent_radius: float = 2.0  # an agent this close to a candidate is "along" it
-    cand_dedup: float = 1.0  # candidates closer than this (max pointwise, m) are one
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "extent", tuple(float(v) for v in self.extent))
-
-    def as_dict(self) -> dict:
-        d = asdict(self)
-        d["extent"] = list(self.extent)
-        return d
 
 
 def quaternion_yaw(rotation) -> float:
     """Yaw of a [w, x, y, z] quaternion: the devkit's quaternion_yaw, without pyquaternion."""
     w, x, y, z = rotation
     return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
-
-
-def to_local(xy: np.ndarray, origin: np.ndarray, yaw: float) -> np.ndarray:
-    """Global -> agent frame; the same rotation as the devkit's convert_global_coords_to_local."""
-    a = np.pi / 2 - yaw
-    c, s = np.cos(a), np.sin(a)
-    d = np.asarray(xy, float) - origin
-    return np.stack([c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
-def to_global(xy: np.ndarray, origin: np.ndarray, yaw: float) -> np.ndarray:
-    a = np.pi / 2 - yaw
-    c, s = np.cos(a), np.sin(a)
-    xy = np.asarray(xy, float)
-    return (
-        np.stack([c * xy[..., 0] + s * xy[..., 1], -s * xy[..., 0] + c * xy[..., 1]], -1) + origin
-    )
 
 
 def in_extent(xy: np.ndarray, extent) -> np.ndarray:
@@ -110,7 +67,7 @@ class DevkitReader:
     def _timestamp(self, record) -> float:
         return 1e-6 * self.nusc.get("sample", record["sample_token"])["timestamp"]
 
-    def _history(self, instance: str, sample: str, origin: np.ndarray, yaw0: float):
+    def _history(self, instance: str, sample: str, pose: np.ndarray):
         """[H, F] features and [H] mask, oldest first; missing steps are 0 and False."""
         now = self.helper.get_sample_annotation(instance, sample)
         past = self.helper.get_past_for_agent(instance, sample, 2.0, False, just_xy=False)
@@ -126,7 +83,7 @@ class DevkitReader:
         mask = np.array([r is not None for r in rows])
         xy = np.array([(r[0], r[1]) if r else (0.0, 0.0) for r in rows])
         feats = np.zeros((H, AGENT_FEATURES), dtype=np.float32)
-        feats[:, :2] = to_local(xy, origin, yaw0)
+        feats[:, :2] = global_to_local(xy, pose)
         # Speed, acceleration and yaw rate from consecutive annotations, like the devkit's
         # velocity / acceleration / heading_change_rate (NaN there -> 0 and no mask here).
         speed = [None] * H
@@ -153,20 +110,19 @@ class DevkitReader:
             ann = self.helper.get_sample_annotation(instance, sample)
         except KeyError:
             raise SampleError(token, "no sample_annotation for this instance and sample") from None
-        origin = np.asarray(ann["translation"][:2], float)
-        yaw0 = quaternion_yaw(ann["rotation"])
+        pose = np.array([*ann["translation"][:2], quaternion_yaw(ann["rotation"])], float)
         future = self.helper.get_future_for_agent(instance, sample, 6.0, in_agent_frame=False)
         if len(future) < FUTURE_STEPS:
             raise SampleError(token, f"the future has {len(future)} of {FUTURE_STEPS} steps")
         gt_global = np.asarray(future[:FUTURE_STEPS], float)
-        hist, hist_mask = self._history(instance, sample, origin, yaw0)
-        agents, agents_mask, agents_type, agents_now = self._agents(instance, sample, origin, yaw0)
+        hist, hist_mask = self._history(instance, sample, pose)
+        agents, agents_mask, agents_type, agents_now = self._agents(instance, sample, pose)
         return {
             "token": token,
             "map_name": self.helper.get_map_name_from_sample_token(sample),
-            "pose": np.array([origin[0], origin[1], yaw0]),
+            "pose": pose,
             "gt_global": gt_global,
-            "gt": to_local(gt_global, origin, yaw0),
+            "gt": global_to_local(gt_global, pose),
             "hist": hist,
             "hist_mask": hist_mask,
             "agents": agents,
@@ -175,7 +131,7 @@ class DevkitReader:
             "agents_now": agents_now,
         }
 
-    def _agents(self, instance: str, sample: str, origin: np.ndarray, yaw0: float):
+    def _agents(self, instance: str, sample: str, pose: np.ndarray):
         anns = [
             (ann, kind)
             for ann in self.helper.get_annotations_for_sample(sample)
@@ -183,8 +139,8 @@ class DevkitReader:
             and (kind := agent_type(ann["category_name"])) is not None
         ]
         H = HISTORY_STEPS
-        pos = to_local(
-            np.asarray([a["translation"][:2] for a, _ in anns], float).reshape(-1, 2), origin, yaw0
+        pos = global_to_local(
+            np.asarray([a["translation"][:2] for a, _ in anns], float).reshape(-1, 2), pose
         )
         inside = np.nonzero(in_extent(pos, self.s.extent))[0]
         if len(inside) == 0:
@@ -194,7 +150,7 @@ class DevkitReader:
                 np.zeros(0, np.int8),
                 np.zeros((0, 2)),
             )
-        hist = [self._history(anns[i][0]["instance_token"], sample, origin, yaw0) for i in inside]
+        hist = [self._history(anns[i][0]["instance_token"], sample, pose) for i in inside]
         return (
             np.stack([h[0] for h in hist]),
             np.stack([h[1] for h in hist]),
@@ -216,16 +172,16 @@ class SampleBuilder:
         if map_name not in self.maps:
             raise SampleError(token, f"map {map_name!r} was not loaded")
         table = self.maps[map_name]
-        origin, yaw0 = raw["pose"][:2], float(raw["pose"][2])
+        pose = raw["pose"]
         gt, agents_now = raw["gt"], raw["agents_now"]
 
-        ids, lane_xy, lane_yaw, lane_valid = self._lanes(table, origin, yaw0)
+        ids, lane_xy, lane_yaw, lane_valid = self._lanes(table, pose)
         if len(ids) == 0:
             raise SampleError(token, f"no lane or lane connector of map {map_name} in the extent")
         lane_is_start = self._start_nodes(lane_xy, lane_yaw, lane_valid)
         lane_visit = self._visits(gt, lane_xy, lane_yaw, lane_valid)
         agent_lane = self._agent_lane_edges(agents_now, lane_xy, lane_valid)
-        cand = self._candidates(table, ids[lane_is_start], origin, yaw0)
+        cand = self._candidates(table, ids[lane_is_start], pose)
         cand_label = self._closest_candidate(cand, gt)
         cand_agent = self._candidate_agents(cand, agents_now)
 
@@ -251,13 +207,13 @@ class SampleBuilder:
             "cand_agent": cand_agent.astype(np.int16),
         }
 
-    def _lanes(self, table: MapTable, origin: np.ndarray, yaw0: float):
+    def _lanes(self, table: MapTable, pose: np.ndarray):
         """Segments with a pose in the extent, their local poses, relative yaws and validity."""
         xmin, xmax, ymin, ymax = self.s.extent
-        centre = to_global(np.array([(xmin + xmax) / 2, (ymin + ymax) / 2]), origin, yaw0)
+        centre = local_to_global(np.array([(xmin + xmax) / 2, (ymin + ymax) / 2]), pose)
         radius = 0.5 * float(np.hypot(xmax - xmin, ymax - ymin))
         ids = table.segments_near(centre, radius)
-        xy, yaw, valid = local_lane_poses(table, ids, origin, yaw0, self.s.extent)
+        xy, yaw, valid = local_lane_poses(table, ids, pose, self.s.extent)
         keep = valid.any(axis=1)
         return ids[keep], xy[keep], yaw[keep], valid[keep]
 
@@ -299,9 +255,10 @@ class SampleBuilder:
         near = (np.where(valid[None], d, np.inf) <= self.s.agent_lane_radius).any(axis=-1)
         return np.stack(np.nonzero(near))
 
-    def _candidates(self, table: MapTable, starts: np.ndarray, origin, yaw0) -> np.ndarray:
+    def _candidates(self, table: MapTable, starts: np.ndarray, pose: np.ndarray) -> np.ndarray:
         """Up to CANDIDATES lane sequences through the start nodes, [C, P, 2] local."""
         s_fwd, s_back = self.s.cand_forward, self.s.cand_backward
+        origin = pose[:2]
         lens = table.seg_len.astype(float) * self.s.lane_resolution
         starts = sorted(
             starts.tolist(),
@@ -324,7 +281,7 @@ class SampleBuilder:
                 segs = back[::-1] + path
                 pts = np.concatenate([table.seg_xy[sg, : table.seg_len[sg]] for sg in segs])
                 line = _resample(pts, origin, s_back, s_fwd, CANDIDATE_POINTS)
-                local = to_local(line, origin, yaw0)
+                local = global_to_local(line, pose)
                 if any(np.abs(local - c).max() < self.s.cand_dedup for c in out):
                     continue
                 out.append(local)
@@ -357,11 +314,12 @@ class SampleBuilder:
         return out
 
 
-def local_lane_poses(table: MapTable, ids: np.ndarray, origin, yaw0: float, extent):
-    """Segment poses in the agent frame: xy [n, P, 2], relative yaw [n, P], valid [n, P]."""
+def local_lane_poses(table: MapTable, ids: np.ndarray, pose: np.ndarray, extent):
+    """Segment poses in the agent frame of ``pose``: xy [n, P, 2], relative yaw [n, P],
+    valid [n, P]."""
     P = table.seg_xy.shape[1]
-    xy = to_local(table.seg_xy[ids], origin, yaw0)
-    yaw = wrap_angle(table.seg_yaw[ids].astype(np.float64) - yaw0)
+    xy = global_to_local(table.seg_xy[ids], pose)
+    yaw = wrap_angle(table.seg_yaw[ids].astype(np.float64) - float(pose[2]))
     valid = (np.arange(P)[None] < table.seg_len[ids][:, None]) & in_extent(xy, extent)
     return xy, yaw, valid
 

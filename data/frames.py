@@ -1,35 +1,47 @@
-"""Agent frame <-> global frame, with the devkit's convention.
+"""Agent frame <-> global frame: the project's one transform, for numpy arrays and torch tensors.
 
-The agent frame has its origin at the target's position and the target's
-heading along +y (``PredictHelper(..., in_agent_frame=True)``). For a pose
-(x, y, yaw), yaw being the annotation's heading from the global x axis, the
-devkit's ``convert_local_coords_to_global`` is a rotation by (yaw - pi/2)
-followed by the translation; these batched versions match it exactly.
+The agent frame of a pose (x, y, yaw) has its origin at (x, y) and the heading along +y:
+``global_to_local`` equals the devkit's ``convert_global_coords_to_local`` (a rotation by
+pi/2 - yaw after the translation), ``local_to_global`` its ``convert_local_coords_to_global``.
+``pose`` is ``[3]`` (one frame for all of ``xy``) or ``[B, 3]`` (one per leading row of ``xy``);
+``xy`` is ``[..., 2]``; the result has the shape and the library of ``xy``.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 
-def _rotation(pose: torch.Tensor, sign: float) -> torch.Tensor:
-    angle = sign * (pose[..., 2] - math.pi / 2)
-    c, s = torch.cos(angle), torch.sin(angle)
-    return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)  # [..., 2, 2]
+def _rotation(pose, ndim: int):
+    """cos and sin of pi/2 - yaw, shaped to broadcast against an ``ndim``-d ``xy``."""
+    lib = torch if torch.is_tensor(pose) else np
+    angle = math.pi / 2 - pose[..., 2]
+    shape = tuple(angle.shape) + (1,) * (ndim - 1 - angle.ndim)
+    return lib.cos(angle).reshape(shape), lib.sin(angle).reshape(shape)
 
 
-def local_to_global(xy: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-    """xy [B, ..., 2] in each sample's agent frame, pose [B, 3] -> global [B, ..., 2]."""
-    rot = _rotation(pose, 1.0)
-    flat = xy.reshape(xy.shape[0], -1, 2)
-    out = torch.einsum("bij,bnj->bni", rot, flat) + pose[:, None, :2]
-    return out.reshape(xy.shape)
+def _stack(x, y):
+    return torch.stack([x, y], -1) if torch.is_tensor(x) else np.stack([x, y], -1)
 
 
-def global_to_local(xy: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-    """Inverse of ``local_to_global``."""
-    rot = _rotation(pose, -1.0)
-    flat = xy.reshape(xy.shape[0], -1, 2) - pose[:, None, :2]
-    return torch.einsum("bij,bnj->bni", rot, flat).reshape(xy.shape)
+def global_to_local(xy, pose):
+    """Global ``xy [..., 2]`` -> the agent frame of ``pose``."""
+    xy = xy if torch.is_tensor(xy) else np.asarray(xy, dtype=float)
+    pose = pose if torch.is_tensor(pose) else np.asarray(pose, dtype=float)
+    c, s = _rotation(pose, xy.ndim)
+    origin = pose[..., :2].reshape(tuple(c.shape) + (2,))
+    d = xy - origin
+    return _stack(c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1])
+
+
+def local_to_global(xy, pose):
+    """Inverse of ``global_to_local``: agent-frame ``xy [..., 2]`` -> global."""
+    xy = xy if torch.is_tensor(xy) else np.asarray(xy, dtype=float)
+    pose = pose if torch.is_tensor(pose) else np.asarray(pose, dtype=float)
+    c, s = _rotation(pose, xy.ndim)
+    origin = pose[..., :2].reshape(tuple(c.shape) + (2,))
+    x, y = xy[..., 0], xy[..., 1]
+    return _stack(c * x + s * y, -s * x + c * y) + origin

@@ -106,8 +106,13 @@ class MapTable:
     @classmethod
     def load(cls, path: Path) -> MapTable:
         with np.load(path, allow_pickle=False) as z:
-            kw = {f.name: z[f.name] for f in fields(cls) if f.name != "name"}
-            return cls(name=str(z["name"]), **kw)
+            return cls.from_arrays(z)
+
+    @classmethod
+    def from_arrays(cls, arrays) -> MapTable:
+        """The table of the arrays ``save`` wrote (a mapping of name -> array)."""
+        kw = {f.name: arrays[f.name] for f in fields(cls) if f.name != "name"}
+        return cls(name=str(arrays["name"]), **kw)
 
 
 def _csr(src: np.ndarray, dst: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,30 +1,41 @@
 """Build the data cache of every split: ``python -m data.preprocess data=... [splits=[...]]``.
 
-Prints per split the sample count, skipped count, cache size and build time.
-Bad input prints one line naming the file or field and the fix, and exits 1.
+Prints per split the sample count, skipped count, cache size and build time. Bad input
+prints one line naming the file or setting and the fix, and exits 2.
 """
 
 from __future__ import annotations
 
 import time
-from pathlib import Path
+from dataclasses import dataclass, field
 
-import hydra
-from omegaconf import DictConfig
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig
 
-CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "configs")
+from common.entry import program
+from common.settings import PathsConfig, build, check_settings, setting
+from data.config import DataConfig
+from data.devkit import SPLITS
+
+
+@dataclass
+class PreprocessConfig:
+    """configs/preprocess.yaml."""
+
+    data: DataConfig = MISSING
+    paths: PathsConfig = field(default_factory=PathsConfig)
+    splits: list[str] = setting(list(SPLITS), choices=SPLITS, each=True)
+
+
+ConfigStore.instance().store(name="preprocess_schema", node=PreprocessConfig)
 
 
 def run(cfg: DictConfig) -> list[dict]:
-    from hydra.utils import instantiate
-
-    dm = instantiate(cfg.data)
+    check_settings(cfg, PreprocessConfig)
+    dm = build(cfg.data, "data")
     dm.ensure_world()
-    rows = []
     with dm.devkit_context() as context:
-        for split in cfg.splits:
-            rows.append(_build(dm, split, context))
-    return rows
+        return [_build(dm, split, context) for split in cfg.splits]
 
 
 def _build(dm, split: str, context) -> dict:
@@ -49,16 +60,7 @@ def _build(dm, split: str, context) -> dict:
     return row
 
 
-@hydra.main(config_path=CONFIG_DIR, config_name="preprocess", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    from cli import one_line_errors
-
-    with one_line_errors("data.preprocess"):
-        run(cfg)
-
+main = program("data.preprocess", config_name="preprocess")(run)
 
 if __name__ == "__main__":
-    from cli import exit_on_bad_arguments
-
-    exit_on_bad_arguments("data.preprocess", Path(__file__).resolve().parents[1] / "configs")
     main()

@@ -30,7 +30,8 @@ from data.batch import (
     VECTOR_FEATURES,
     VECTOR_POINTS,
 )
-from data.features import SampleSettings, local_lane_poses
+from data.config import SampleSettings
+from data.features import local_lane_poses
 from data.lane_graph import MapTable
 
 SUCCESSOR = ("lane", "successor", "lane")
@@ -90,7 +91,7 @@ def _precache(store) -> None:
 def record_to_hetero(rec: dict, table: MapTable, settings: SampleSettings) -> HeteroData:
     pose = rec["pose"].astype(np.float64)
     ids = rec["lane_ids"].astype(np.int64)
-    xy, yaw, valid = local_lane_poses(table, ids, pose[:2], float(pose[2]), settings.extent)
+    xy, yaw, valid = local_lane_poses(table, ids, pose, settings.extent)
     lanes = np.zeros((len(ids), xy.shape[1], LANE_FEATURES), np.float32)
     lanes[..., 0:2] = xy
     lanes[..., 2] = yaw

@@ -1,12 +1,10 @@
-"""The one error type of the ensemble/evaluation layer.
+"""The ensemble's errors: one line naming the member or file at fault and the fix."""
 
-CLIs catch it and print its one-line message (file, field, fix) instead of a
-stack trace; subclasses only sort the causes for tests and callers.
-"""
+from common.errors import MbrmError
 
 
-class EnsembleError(Exception):
-    """Bad input to ensemble composition or evaluation; the message names the fix."""
+class EnsembleError(MbrmError):
+    """Bad input to ensemble composition; the message names the fix."""
 
 
 class ProposalFileError(EnsembleError):
@@ -19,7 +17,3 @@ class MissingMemberError(EnsembleError):
 
 class MemberMismatchError(EnsembleError):
     """Members disagree on tokens or data cache hash, or disagree with the targets."""
-
-
-class ResultsExistError(EnsembleError):
-    """A result folder exists and force=true was not given."""

@@ -1,5 +1,7 @@
 """The error type the metrics raise for bad input (one line, names the field and the fix)."""
 
+from common.errors import MbrmError
 
-class MetricsError(ValueError):
+
+class MetricsError(MbrmError, ValueError):
     """Bad input to a metric, the devkit evaluation or a submission file."""

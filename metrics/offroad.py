@@ -33,12 +33,6 @@ from metrics.errors import MetricsError
 
 PIXELS_PER_METER = 10
 SPLINE_POINTS = 200
-MAP_NAMES = (
-    "singapore-onenorth",
-    "singapore-hollandvillage",
-    "singapore-queenstown",
-    "boston-seaport",
-)
 
 
 @dataclass(frozen=True)
@@ -71,8 +65,10 @@ def _map_file(dataroot: Path, map_name: str) -> Path:
 def _mask_key(dataroot: str | os.PathLike, map_name: str) -> tuple:
     """What identifies a mask: the dataroot, the map, and the map file's size and mtime (so a
     regenerated world at the same path is never served a stale mask)."""
-    if map_name not in MAP_NAMES:
-        raise MetricsError(f"map name {map_name!r} is not a nuScenes map; use one of {MAP_NAMES}")
+    from nuscenes.map_expansion.map_api import locations  # the devkit's list of maps
+
+    if map_name not in locations:
+        raise MetricsError(f"map name {map_name!r} is not a nuScenes map; use one of {locations}")
     root = Path(dataroot).resolve()
     path = _map_file(root, map_name)
     if not path.is_file():

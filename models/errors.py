@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from common.errors import MbrmError
 
-class ModelError(Exception):
+
+class ModelError(MbrmError):
     """A member model cannot be built or cannot continue training."""
 
 

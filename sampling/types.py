@@ -6,8 +6,10 @@ from dataclasses import dataclass
 
 import torch
 
+from common.errors import MbrmError
 
-class SamplingError(ValueError):
+
+class SamplingError(MbrmError, ValueError):
     """Bad sampler input (non-finite proposals, negative weights, k too large, shapes)."""
 
 

@@ -1,10 +1,10 @@
 """Surviving bad days: a table of bad inputs across the CLIs (docs/bad_inputs.md).
 
-Each case runs the real command in a subprocess and checks that it exits non-zero with ONE
-line on stderr that names the file or field and the fix, prints no stack trace, and leaves
+Each case runs the real command in a subprocess and checks that it exits 2 with ONE line
+on stderr that names the file or field and the fix, prints no stack trace, and leaves
 every file that was on disk before byte-for-byte (and mtime) unchanged. Worlds are tiny
-copies of the session's ``tiny_world``; members are fabricated (ensemble/fabricate.py), so
-nothing is trained.
+copies of the session's ``tiny_world``; members are fabricated (tests/fixtures/ensemble.py),
+so nothing is trained.
 """
 
 from __future__ import annotations
@@ -20,8 +20,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hydra import compose, initialize_config_dir
 
-from ensemble.fabricate import fabricate_world
+import data.preprocess  # noqa: F401 (registers the schemas the configs name)
+import evaluate  # noqa: F401
+import train  # noqa: F401
+from common.entry import error_line
+from tests.fixtures.ensemble import fabricate_world
 from tests.helpers import REPO, run_cli
 
 CONFIGS = REPO / "configs"
@@ -73,7 +78,9 @@ def unchanged(before: dict[str, tuple[str, int]]) -> list[str]:
 
 def the_error_line(done) -> str:
     """The single stderr line of a failed command (asserting there is exactly one)."""
-    assert done.returncode != 0, f"exit 0\nstdout: {done.stdout[-2000:]}\nstderr: {done.stderr}"
+    assert done.returncode == 2, (
+        f"exit {done.returncode}\nstdout: {done.stdout[-2000:]}\nstderr: {done.stderr}"
+    )
     assert "Traceback" not in done.stderr + done.stdout, done.stderr
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert len(lines) == 1, "expected one line on stderr, got:\n" + done.stderr
@@ -240,6 +247,21 @@ def train_bad_value_type(env: Env) -> Setup:
     return Setup([*args, f"paths.root={env.tmp}"], [env.world])
 
 
+def train_sweep_unknown_model(env: Env) -> Setup:
+    args = [TRAIN[0], "-m", *TRAIN[1:], "model=cv,nosuch", "seed=0", f"paths.root={env.tmp}"]
+    return Setup(args, [])
+
+
+def train_zero_batch(env: Env) -> Setup:
+    args = [*TRAIN, f"data.dataroot={env.world}", "model=cv", "seed=0", "data.batch_size=0"]
+    return Setup([*args, f"paths.root={env.tmp}"], [env.world])
+
+
+def pre_negative_workers(env: Env) -> Setup:
+    args = [*PREPROCESS, "data=nuscenes", f"data.dataroot={env.world}", "data.num_workers=-1"]
+    return Setup([*args, f"paths.root={env.tmp}"], [env.world])
+
+
 def train_member_dir_blocked(env: Env) -> Setup:
     blocker = env.tmp / "a-file"
     blocker.write_text("keep me\n")
@@ -344,6 +366,10 @@ def eval_unknown_split(env: Env) -> Setup:
     return Setup(eval_on(env, env.members, "split=test"), [env.members])
 
 
+def eval_zero_k(env: Env) -> Setup:
+    return Setup(eval_on(env, env.members, "k=[0,5]"), [env.members])
+
+
 # (case, phrases the one error line must contain). ``slow``: the costly, redundant ones.
 CASES = [
     pytest.param(gen_existing_output, ["exists and is not empty", "--force"], id="gen-exists"),
@@ -387,7 +413,7 @@ CASES = [
     ),
     pytest.param(
         pre_unknown_split,
-        ["split 'test' is unknown", "train, train_val, val"],
+        ["splits=['test']: 'test' is not one of train, train_val, val"],
         id="pre-unknown-split",
         marks=pytest.mark.slow,
     ),
@@ -398,15 +424,16 @@ CASES = [
         marks=pytest.mark.slow,
     ),
     pytest.param(
+        pre_negative_workers, ["data.num_workers=-1 must be >= 0"], id="pre-negative-workers"
+    ),
+    pytest.param(
         pre_bad_value_type,
-        ["NuScenesDataModule", "'abc'", "check the data.* overrides"],
+        ["data.shard_size='abc' is not an integer", "data.shard_size override"],
         id="pre-bad-value",
         marks=pytest.mark.slow,
     ),
     pytest.param(train_missing_seed, ["seed is required", "seed=3"], id="train-no-seed"),
-    pytest.param(
-        train_text_seed, ["seed must be a non-negative integer", "'abc'"], id="train-seed-text"
-    ),
+    pytest.param(train_text_seed, ["seed='abc' is not an integer"], id="train-seed-text"),
     pytest.param(
         train_unknown_model,
         ["unknown model 'transformer9000'", "lapred", "pgp"],
@@ -425,20 +452,27 @@ CASES = [
         marks=pytest.mark.slow,
     ),
     pytest.param(
+        train_sweep_unknown_model,
+        ["unknown model 'nosuch'", "cv, laformer, lapred, pgp"],
+        id="train-sweep-unknown-model",
+        marks=pytest.mark.slow,
+    ),
+    pytest.param(train_zero_batch, ["data.batch_size=0 must be >= 1"], id="train-zero-batch"),
+    pytest.param(
         train_bad_epochs,
-        ["max_epochs", "-3", "model.*"],
+        ["model.max_epochs=-3 must be >= 1", "model.max_epochs override"],
         id="train-bad-epochs",
         marks=pytest.mark.slow,
     ),
     pytest.param(
         train_bad_value_type,
-        ["NuScenesDataModule", "ValueError", "'abc'", "check the data.* overrides"],
+        ["data.shard_size='abc' is not an integer", "data.shard_size override"],
         id="train-bad-value",
         marks=pytest.mark.slow,
     ),
     pytest.param(
         train_member_dir_blocked,
-        ["a-file/m", "Not a directory", "choose another folder"],
+        ["a-file/m", "a-file is a file", "choose another folder"],
         id="train-member-dir-blocked",
     ),
     pytest.param(
@@ -486,9 +520,10 @@ CASES = [
     pytest.param(eval_root_blocked, ["a-file is a file", "paths.root"], id="eval-root-blocked"),
     pytest.param(
         eval_unknown_split,
-        ["split=test is not a prediction split", "train, train_val, val"],
+        ["split='test' is not one of train, train_val, val"],
         id="eval-unknown-split",
     ),
+    pytest.param(eval_zero_k, ["k=[0, 5]: 0 must be >= 1"], id="eval-zero-k"),
 ]
 
 
@@ -528,7 +563,7 @@ def test_bad_input_is_one_line_and_loses_nothing(case, phrases, request, outcome
 
 def test_corrupted_cache_shard_is_rebuilt_with_a_message(tmp_path, tiny_world, caplog):
     """Not an error: a shard failing its checksum is rebuilt (and says so), the rest kept."""
-    from data.cache import verify_split
+    from data.cache.verify import verify_split
     from data.datamodule import NuScenesDataModule
 
     datamodule = NuScenesDataModule(
@@ -556,29 +591,40 @@ def test_corrupted_cache_shard_is_rebuilt_with_a_message(tmp_path, tiny_world, c
 
 
 @pytest.mark.parametrize(
-    ("arguments", "phrase"),
+    ("config", "overrides", "phrase"),
     [
-        (["model=transformer9000", "seed=0"], "unknown model 'transformer9000'"),
-        (["variant=bayesian"], "unknown variant 'bayesian'"),
-        (["model=", "seed=0"], "unknown model ''"),
-        (["-m", "model=pgp,nosuch", "seed=0"], "unknown model 'nosuch'"),
-        (["data=nosuch"], "unknown data 'nosuch'"),
-        (["seed=0", "k=[1,"], "malformed override"),
-        ([f"paths.root={__file__}/root"], f"{__file__} is a file"),
+        ("train", ["model=transformer9000", "seed=0"], "unknown model 'transformer9000'"),
+        ("train", ["variant=bayesian"], "unknown variant 'bayesian'"),
+        ("train", ["model=", "seed=0"], "unknown model '' (an empty name)"),
+        ("preprocess", ["data=nosuch"], "unknown data 'nosuch'"),
+        ("train", ["seed=0", "k=[1,"], "malformed override 'k=[1,'"),
+        ("train", ["seed=abc"], "seed='abc' is not an integer"),
+        ("train", ["data.flip_prob=often"], "data.flip_prob='often' is not a number"),
+        ("train", ["data.pin_memory=maybe"], "data.pin_memory='maybe' is not true or false"),
+        ("train", ["data.nokey=1"], "unknown setting data.nokey"),
+        ("evaluate", ["k=[1,x]"], "k[1]='x' is not an integer"),
     ],
 )
-def test_precheck_explains_what_hydra_would_print_in_many_lines(arguments, phrase):
-    """The check train.py / preprocess.py should run first (cli.exit_on_bad_arguments)."""
-    from cli import precheck_arguments
+def test_hydra_composition_errors_are_one_line(config, overrides, phrase):
+    """What Hydra raises while composing (the program wrapper prints error_line of it)."""
+    with initialize_config_dir(str(CONFIGS), version_base="1.3"), pytest.raises(Exception) as info:
+        compose(config, overrides=overrides)
+    line = error_line(info.value)
+    assert line is not None and phrase in line and "\n" not in line, line
 
-    problem = precheck_arguments(arguments, CONFIGS)
-    assert problem is not None and phrase in problem
-    assert "\n" not in problem
+
+def test_good_command_lines_compose():
+    good = ["model=lapred", "seed=0", "variant=dropout", "trainer=cpu", "+x=1"]
+    with initialize_config_dir(str(CONFIGS), version_base="1.3"):
+        assert compose("train", overrides=good).variant.passes == 3
+        assert compose("train", overrides=["hydra/launcher=submitit_slurm", "~data"])
+        assert compose("evaluate", overrides=["k=[1,5]"]).k == [1, 5]
 
 
-def test_precheck_passes_good_arguments():
-    from cli import precheck_arguments
-
-    good = ["-m", "model=lapred,pgp", "seed=0,1", "variant=dropout", "trainer=cpu", "+x=1"]
-    assert precheck_arguments(good, CONFIGS) is None
-    assert precheck_arguments(["hydra/launcher=submitit_slurm", "~data"], CONFIGS) is None
+def test_a_file_in_the_way_is_named(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("keep me\n")
+    error = NotADirectoryError(20, "Not a directory", str(blocker / "root" / "hydra"))
+    line = error_line(error)
+    assert f"{blocker} is a file" in line and "paths.root" in line
+    assert error_line(RuntimeError("a bug")) is None  # bugs keep their traceback

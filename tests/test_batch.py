@@ -2,7 +2,8 @@
 
 import torch
 
-from data.batch import FUTURE_STEPS, HISTORY_STEPS, random_batch
+from data.batch import FUTURE_STEPS, HISTORY_STEPS
+from tests.fixtures.batch import random_batch
 
 
 def test_random_batch_is_consistent():

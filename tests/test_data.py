@@ -17,7 +17,8 @@ import torch
 
 from data.augment import EpochSampler, RandomFlip
 from data.batch import CANDIDATES, FUTURE_STEPS, HISTORY_STEPS, SceneBatch
-from data.cache import build_split, sha256_file
+from data.cache.build import build_split
+from data.cache.format import sha256_file
 from data.datamodule import NuScenesDataModule
 from data.dataset import collate_scenes
 from data.devkit import check_dataroot, load_map, split_tokens

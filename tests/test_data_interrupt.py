@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from data.cache import verify_split
+from data.cache.verify import verify_split
 from tests.helpers import REPO
 
 

@@ -6,8 +6,8 @@ import pytest
 from omegaconf import OmegaConf
 
 from ensemble.errors import EnsembleError, MemberMismatchError, MissingMemberError
-from ensemble.fabricate import fabricate_targets, write_member
 from ensemble.members import MemberSpec, available_seeds, load_members, resolve_members
+from tests.fixtures.ensemble import fabricate_targets, write_member
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "ensemble"
 

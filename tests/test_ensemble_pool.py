@@ -5,10 +5,10 @@ import pytest
 import torch
 
 from ensemble.errors import EnsembleError
-from ensemble.fabricate import fabricate_targets, member_proposals
 from ensemble.pool import pool
 from ensemble.proposals import ProposalSet
 from ensemble.weights import fit_member_weights
+from tests.fixtures.ensemble import fabricate_targets, member_proposals
 
 AGENTS = 8
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from ensemble.errors import MemberMismatchError, ProposalFileError
-from ensemble.fabricate import fabricate_targets, member_proposals
 from ensemble.proposals import load_proposals, save_proposals
+from tests.fixtures.ensemble import fabricate_targets, member_proposals
 
 
 def _meta(**changes):

@@ -11,9 +11,12 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 import evaluate
-from ensemble.errors import EnsembleError, MissingMemberError, ProposalFileError, ResultsExistError
-from ensemble.fabricate import fabricate_world
-from ensemble.tables import ROW_KEYS
+from common.errors import MbrmError, UsageError
+from data.errors import DataError
+from ensemble.errors import EnsembleError, MissingMemberError, ProposalFileError
+from experiments.errors import ExperimentError, ResultsExistError
+from experiments.tables import ROW_KEYS
+from tests.fixtures.ensemble import fabricate_world
 
 REPO = Path(__file__).resolve().parents[1]
 # Small but complete: every code path of Table I, a fraction of the sampler cost.
@@ -148,7 +151,7 @@ def test_proposal_sweep_says_when_fewer_seeds_exist(world):
 
 def test_bad_inputs_are_clear_errors(world, tmp_path):
     root, made = world
-    with pytest.raises(EnsembleError, match="unknown sampler 'bogus'.*valid: .*topk"):
+    with pytest.raises(UsageError, match="unknown sampler 'bogus'.*valid: .*topk"):
         evaluate.run(make_cfg(root, *CHEAP, "name=bad", "samplers=[topk,bogus]"))
     with pytest.raises(
         MissingMemberError, match="python train.py model=lapred variant=dropout seed=7"
@@ -178,8 +181,24 @@ def test_bad_inputs_are_clear_errors(world, tmp_path):
     blocked = tmp_path / "blocked"
     blocked.mkdir()
     (blocked / "results").write_text("not a folder")
-    with pytest.raises(EnsembleError, match="cannot write results"):
+    with pytest.raises(ExperimentError, match="cannot write results"):
         evaluate.run(make_cfg(blocked, *CHEAP))
+    # Settings out of range or of the wrong kind, before any work.
+    for override, phrase in [
+        ("k=[0,5]", r"k=\[0, 5\]: 0 must be >= 1"),
+        ("miss_threshold=0", "miss_threshold=0 must be > 0"),
+        ("nms_threshold=-1", "nms_threshold=-1 is not auto or a number > 0"),
+        ("tune_max_agents=0", "tune_max_agents=0 must be >= 1"),
+    ]:
+        with pytest.raises(MbrmError, match=phrase):
+            evaluate.run(make_cfg(root, *CHEAP, "name=bad", override))
+    with pytest.raises(MbrmError, match="experiment.max_members_per_family=0 must be >= 1"):
+        evaluate.run(
+            make_cfg(
+                root, *CHEAP, "experiment=proposal_sweep", "experiment.max_members_per_family=0"
+            )
+        )
+    assert not (root / "results" / "bad").exists()
 
 
 def test_nan_member_is_refused_with_member_and_token(tmp_path):
@@ -210,7 +229,7 @@ def test_read_only_results_folder(world, tmp_path):
     (root / "results").mkdir(parents=True)
     os.chmod(root / "results", 0o555)
     try:
-        with pytest.raises(EnsembleError, match="cannot write results"):
+        with pytest.raises(ExperimentError, match="cannot write results"):
             evaluate.run(make_cfg(root, *CHEAP))
     finally:
         os.chmod(root / "results", 0o755)
@@ -231,8 +250,8 @@ def _one_error_line(done: subprocess.CompletedProcess) -> str:
     assert "Traceback" not in done.stderr
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert len(lines) == 1, done.stderr
-    assert lines[0].startswith("error: ")
-    return lines[0]
+    assert lines[0].startswith("evaluate.py: error: ")
+    return lines[0].removeprefix("evaluate.py: ")
 
 
 def test_cli_prints_one_line_and_exits_nonzero(tmp_path):
@@ -252,5 +271,5 @@ def test_corrupted_targets_file_is_refused(tmp_path):
     data[len(data) // 2] ^= 0x01
     path.write_bytes(bytes(data))
     cfg = make_cfg(tmp_path, *CHEAP, "ensemble.members=[{model: pgp, seeds: [0]}]")
-    with pytest.raises(EnsembleError, match="corrupted targets file"):
+    with pytest.raises(DataError, match="corrupted targets file"):
         evaluate.run(cfg)

@@ -8,7 +8,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 import evaluate
-from ensemble.fabricate import FakeTargets, fabricate_world
+from tests.fixtures.ensemble import FakeTargets, fabricate_world
 
 
 def _targets_from_dataroot(dataroot) -> FakeTargets:

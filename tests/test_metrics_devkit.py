@@ -284,7 +284,9 @@ def test_submission_and_devkit_eval_bad_input(tmp_path):
 def test_devkit_metrics_unpatched_loads_all_four_maps(world):
     """The devkit exactly as shipped (OffRoadRate rasterises all four canvases, ~3 GB)."""
     root, tokens, _ = world
-    for name in offroad.MAP_NAMES:
+    from nuscenes.map_expansion.map_api import locations
+
+    for name in locations:
         if name != MAP:
             write_map_placeholder(root, name)
     helper = devkit_eval.make_helper(root)

@@ -12,7 +12,7 @@ import torch
 from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
 
-from data.batch import FUTURE_STEPS, random_batch
+from data.batch import FUTURE_STEPS
 from models.base import MemberModule
 from models.baselines import ConstantVelocity
 from models.errors import ModelError, NonFiniteLossError
@@ -21,6 +21,7 @@ from models.lapred import LaPredMember
 from models.layers import batched_kmeans, cluster_means, dense_by_batch
 from models.paths import decode_along
 from models.pgp import PGPMember, out_edge_table
+from tests.fixtures.batch import random_batch
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "model"
 

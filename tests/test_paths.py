@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from data.batch import FUTURE_STEPS, random_batch
+from data.batch import FUTURE_STEPS
 from models.paths import (
     CUE_FEATURES,
     ProfileHead,
@@ -21,6 +21,7 @@ from models.paths import (
     select_diverse,
     straight_path,
 )
+from tests.fixtures.batch import random_batch
 
 STEPS = torch.arange(1, FUTURE_STEPS + 1) * 0.5
 

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
 import yaml
 from hydra import compose, initialize_config_dir
 
+import train  # registers the config schema that configs/train.yaml names
+from common.errors import UsageError
 from ensemble.proposals import load_proposals
 from tests.helpers import REPO, run_cli
 
@@ -34,9 +38,7 @@ def root(tmp_path_factory):
 
 
 def _train(root, *overrides):
-    from train import train_member
-
-    return train_member(compose_train(root, *overrides))
+    return train.train_member(compose_train(root, *overrides))
 
 
 @pytest.mark.parametrize("family", ["lapred", "pgp", "laformer", "cv"])
@@ -95,8 +97,6 @@ def test_complete_member_is_skipped(root, capsys):
 
 
 def test_member_trained_with_another_config_is_refused_not_reused(tmp_path):
-    from cli import UsageError
-
     member = _train(tmp_path, "model=cv", "seed=0")
     stamp = (member / "member.yaml").stat().st_mtime_ns
     with pytest.raises(UsageError, match=r"another config \(model.max_epochs differ\)"):
@@ -162,14 +162,36 @@ def test_checkpoints_load_without_pickle(root):
         (["model=lapred"], "seed is required"),
         (["model=transformer9000", "seed=0"], "lapred"),
         (["model=lapred", "variant=bayesian", "seed=0"], "dropout"),
-        (["model=lapred", "seed=-1"], "non-negative"),
+        (["model=lapred", "seed=-1"], "seed=-1 must be >= 0"),
+        (["model=lapred", "seed=0", "data.batch_size=0"], "data.batch_size=0 must be >= 1"),
     ],
 )
 def test_bad_arguments_get_one_clear_line(tmp_path, args, expected):
     result = run_cli("train.py", f"paths.root={tmp_path}", *args)
-    assert result.returncode != 0
-    assert expected in result.stderr
+    assert result.returncode == 2
+    assert expected in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert "Traceback" not in result.stderr
+    assert not (tmp_path / "members").exists()  # refused before any work
+
+
+@pytest.mark.parametrize(
+    "override, expected",
+    [
+        ("data.num_workers=-1", "data.num_workers=-1 must be >= 0"),
+        ("data.flip_prob=1.5", "data.flip_prob=1.5 must be >= 0 and <= 1"),
+        ("data.sample.lane_resolution=0", "data.sample.lane_resolution=0 must be > 0"),
+        ("variant.passes=0", "variant.passes=0 must be >= 1"),
+        ("model.module.num_modes=0", "model.module.num_modes=0 must be >= 1"),
+        ("threads=0", "threads=0 must be >= 1"),
+        ("trainer.log_every_n_steps=0", "trainer.log_every_n_steps=0 must be >= 1"),
+        ("predict_splits=[val,test]", "'test' is not one of train, train_val, val"),
+    ],
+)
+def test_settings_out_of_range_are_refused_by_name(tmp_path, override, expected):
+    """Range checks on the composed config, in process (the CLI prints the same line)."""
+    with pytest.raises(UsageError, match=re.escape(expected)):
+        _train(tmp_path, "model=lapred", "seed=0", override)
+    assert not (tmp_path / "members").exists()
 
 
 @pytest.mark.slow

@@ -1,5 +1,6 @@
 # A synthetic nuScenes world, generated on first use (data.synthetic.generate_world).
 _target_: data.datamodule.NuScenesDataModule
+_convert_: all              # plain dicts and lists for the datamodule
 synthetic:
   preset: demo       # tiny | demo | full
   seed: 0
@@ -14,7 +15,8 @@ skip_errors: false         # true: skip samples that cannot be built (listed in 
 shard_size: 256            # samples per cache shard
 pin_memory: false
 progress: true
-# Every setting that changes a sample (all enter the cache key); see data/features.py.
+# Every setting that changes a sample (all enter the cache key). Types and ranges:
+# data/config.py (DataConfig) and data/features.py (SampleSettings).
 sample:
   extent: [-50.0, 50.0, -20.0, 80.0]   # agent frame xmin xmax ymin ymax, m
   lane_resolution: 1.0

@@ -4,9 +4,9 @@ import json
 
 import pytest
 
-from ensemble.errors import ResultsExistError
-from ensemble.results import ResultFolder
-from ensemble.tables import to_csv, to_markdown
+from experiments.errors import ResultsExistError
+from experiments.results import ResultFolder
+from experiments.tables import to_csv, to_markdown
 
 ROWS = [
     {

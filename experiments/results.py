@@ -14,11 +14,15 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-from ensemble.errors import EnsembleError, ResultsExistError
-from ensemble.tables import to_csv, to_markdown
+import numpy as np
+
+from experiments.errors import ExperimentError, ResultsExistError
+from experiments.tables import to_csv, to_markdown
 
 
 class ResultFolder:
+    """``<results_dir>/<name>/`` of one evaluate run."""
+
     def __init__(self, results_dir: str | Path, name: str, force: bool = False) -> None:
         self.results_dir = Path(results_dir)
         self.name = name
@@ -37,7 +41,7 @@ class ResultFolder:
             with tempfile.NamedTemporaryFile(dir=self.results_dir, prefix=".probe-"):
                 pass
         except OSError as exc:
-            raise EnsembleError(
+            raise ExperimentError(
                 f"cannot write results into {self.results_dir} ({exc.strerror}); make it "
                 "writable or set paths.root=<writable folder>"
             ) from exc
@@ -50,11 +54,8 @@ class ResultFolder:
     ) -> Path:
         """Write table.md, table.csv, results.json, figures/ (and extras) atomically."""
         self.check()
-        for stale in self.results_dir.glob(f".{self.name}.tmp-*"):
-            shutil.rmtree(stale, ignore_errors=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{self.name}.tmp-", dir=self.results_dir))
-        tmp.chmod(0o777 & ~_umask())  # mkdtemp makes 0700; results are meant to be shared
-        try:
+
+        def fill(tmp: Path) -> None:
             (tmp / "figures").mkdir()
             (tmp / "table.md").write_text(to_markdown(results["rows"]))
             (tmp / "table.csv").write_text(to_csv(results["rows"]))
@@ -63,20 +64,31 @@ class ResultFolder:
                 figures(tmp / "figures")
             if extra is not None:
                 extra(tmp)
-            self._swap_in(tmp)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return self.final
 
-    def _swap_in(self, tmp: Path) -> None:
-        old = None
-        if self.final.exists():
-            old = self.results_dir / f".{self.name}.old-{os.getpid()}"
-            os.replace(self.final, old)
-        os.replace(tmp, self.final)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        return write_folder(self.results_dir, self.name, fill)
+
+
+def write_folder(parent: Path, name: str, fill: Callable[[Path], None]) -> Path:
+    """``parent/name`` filled by ``fill(tmp)`` in a temp folder, then swapped in: a failed or
+    killed write leaves the old folder (if any) as it was."""
+    parent.mkdir(parents=True, exist_ok=True)
+    for stale in parent.glob(f".{name}.tmp-*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent))
+    tmp.chmod(0o777 & ~_umask())  # mkdtemp makes 0700; results are meant to be shared
+    final, old = parent / name, parent / f".{name}.old-{os.getpid()}"
+    try:
+        fill(tmp)
+        if final.exists():
+            os.replace(final, old)
+        os.replace(tmp, final)
+    except BaseException:
+        if old.exists() and not final.exists():
+            os.replace(old, final)  # the swap failed half-way: put the old folder back
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+    return final
 
 
 def _umask() -> int:
@@ -86,13 +98,8 @@ def _umask() -> int:
 
 
 def _jsonable(value):
-    try:
-        import numpy as np
-
-        if isinstance(value, np.generic):
-            return value.item()
-        if isinstance(value, np.ndarray):
-            return value.tolist()
-    except ImportError:  # pragma: no cover
-        pass
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
     return str(value)

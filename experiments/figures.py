@@ -21,6 +21,8 @@ from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
+from experiments.errors import ExperimentError  # noqa: E402
+
 METHOD_TITLES = {"topk": "Top-k", "mbrm": "MBRM (ours)", "mbrm_paper": "MBRM (paper mode)"}
 MAP_LAYERS = (
     ("drivable_area", "#e6e6e6", "none"),
@@ -84,22 +86,20 @@ def choose_targets(selections: dict, methods: tuple[str, str], k: int, count: in
 
 def figure1(path: Path, pooled, selections: dict, scorer, options) -> None:
     """Rows of targets; columns: all proposals, the first method's k, the second's k."""
-    methods = tuple(str(m) for m in options.methods)
-    k = int(options.k)
+    methods = tuple(options.methods)
+    k = options.k
     if any((m, k) not in selections for m in methods):
         tqdm.write(f"note: Fig. 1 skipped: it needs samplers {methods} at k={k}")
         return
     tokens = list(scorer.targets.tokens)
-    if str(options.tokens) == "auto":
-        indices = choose_targets(selections, methods, k, int(options.count))
+    if options.tokens == "auto":
+        indices = choose_targets(selections, methods, k, options.count)
     else:
         unknown = [t for t in options.tokens if t not in tokens]
         if unknown:
-            from ensemble.errors import EnsembleError
-
-            raise EnsembleError(f"figure1.tokens: {unknown[0]!r} is not a target of this split")
+            raise ExperimentError(f"figure1.tokens: {unknown[0]!r} is not a target of this split")
         indices = [tokens.index(t) for t in options.tokens]
-    margin = float(options.radius)
+    margin = options.radius
     fig, axes = plt.subplots(len(indices), 3, figsize=(12, 4 * len(indices)), squeeze=False)
     origin = scorer.origin.cpu().numpy()
     gt = scorer.gt.cpu().numpy() + origin[:, None]

@@ -1,8 +1,7 @@
-"""Scoring selections against a split's targets: one results row per (method, k).
+"""Scoring selections against a split's targets: the metrics of one results row per (method, k).
 
-Selections are made in target-centred coordinates (global minus the target's
-current position: exact, and keeps the optimisers' numbers small); every metric
-is translation invariant, and off-road is checked after shifting back to global.
+Selections are in target-centred coordinates (global minus each target's current position);
+``Scorer.to_global`` shifts them back for off-road rates and submissions.
 """
 
 from __future__ import annotations
@@ -12,21 +11,17 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ensemble.targets import Targets
+import metrics
+from data.targets import Targets
+from sampling import Selection
 
 METRIC_KEYS = ("minADE", "minFDE", "MR", "offroad", "true_minADE", "true_minFDE")
 
 
 @dataclass
-class Selection:
-    """What a sampler returned, kept for figures and submissions."""
-
-    traj: torch.Tensor  # [A, k, T, 2] target-centred
-    prob: torch.Tensor  # [A, k]
-
-
-@dataclass
 class Scorer:
+    """Metrics of selections against ``targets`` (moved to ``device``, target-centred)."""
+
     targets: Targets
     device: torch.device
     offroad: bool = True
@@ -56,8 +51,6 @@ class Scorer:
         Off-road uses the first k too, unless ``offroad_over_all`` (the devkit's definition
         for one submitted list: every submitted mode counts, whatever k).
         """
-        import metrics
-
         pred = selection.traj.to(self.device).float()
         prob = selection.prob.to(self.device).float()
         row: dict[str, float | None] = {

@@ -1,14 +1,11 @@
 """How good and how different the trained members are, family by family.
 
-    python -m ensemble.member_report [--root artifacts] [--split val]
+    python -m experiments.member_report [--root artifacts] [--split val]
 
-For every family found under ``<root>/members/<model>/deterministic/``: the
-official metrics of each seed's own proposals (ranked by its own
-probabilities, as the devkit ranks them), as mean and spread over seeds;
-then, per pair of families, how much their members disagree: the mean
-distance between their top-1 endpoints and how often those are more than
-2 m apart. Ensembles gain only from disagreement. Written to
-``<root>/results/members/`` as table.md and results.json (temp name, then rename).
+For every family under ``<root>/members/<model>/deterministic/``: the official metrics of
+each seed's own proposals (mean and spread over seeds), then per pair of families the mean
+distance between their top-1 endpoints and the share more than 2 m apart. Written to
+``<root>/results/members/`` (table.md, results.json) atomically.
 """
 
 from __future__ import annotations
@@ -16,17 +13,16 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
-import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ensemble.errors import EnsembleError
+from common.entry import one_line_errors
+from data.targets import load_targets
 from ensemble.members import MemberSpec, available_seeds, load_members
-from ensemble.targets import load_targets
+from experiments.errors import ExperimentError
+from experiments.results import write_folder
 from metrics import min_ade, min_fde, miss_rate, offroad_rate
 from metrics.ranking import devkit_mode_order
 
@@ -61,11 +57,13 @@ def build_report(root: Path, split: str) -> dict:
             specs = [MemberSpec(family, "deterministic", s) for s in seeds]
             members[family] = load_members(root, specs, split)
     if not members:
-        raise SystemExit(f"member_report: no trained members under {root}/members")
+        raise ExperimentError(
+            f"no trained members under {root}/members: train some first (python train.py ...)"
+        )
     first = next(iter(members.values()))[0]
     targets = load_targets(root, first.proposals.meta["data_hash"], split)
     if list(first.proposals.tokens) != list(targets.tokens):
-        raise EnsembleError(f"{first.spec}: proposal tokens differ from the {split} targets")
+        raise ExperimentError(f"{first.spec}: proposal tokens differ from the {split} targets")
     endpoints = {}
     for family, loaded in members.items():
         rows = [member_metrics(m.proposals.traj, m.proposals.prob, targets) for m in loaded]
@@ -144,21 +142,11 @@ def markdown(report: dict) -> str:
 
 
 def write(root: Path, report: dict) -> Path:
-    out = root / "results" / "members"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".members.tmp-", dir=out.parent))
-    (tmp / "table.md").write_text(markdown(report))
-    (tmp / "results.json").write_text(json.dumps(report, indent=2))
-    if out.exists():
-        old = out.with_name(f".members.old-{os.getpid()}")
-        out.rename(old)
-        tmp.rename(out)
-        for path in old.iterdir():
-            path.unlink()
-        old.rmdir()
-    else:
-        tmp.rename(out)
-    return out
+    def files(folder: Path) -> None:
+        (folder / "table.md").write_text(markdown(report))
+        (folder / "results.json").write_text(json.dumps(report, indent=2))
+
+    return write_folder(root / "results", "members", files)
 
 
 def main() -> None:
@@ -166,12 +154,9 @@ def main() -> None:
     parser.add_argument("--root", type=Path, default=Path("artifacts"))
     parser.add_argument("--split", default="val")
     args = parser.parse_args()
-    try:
+    with one_line_errors("experiments.member_report"):
         report = build_report(args.root, args.split)
-    except EnsembleError as error:
-        print(f"member_report: error: {error}", file=sys.stderr)
-        sys.exit(2)
-    out = write(args.root, report)
+        out = write(args.root, report)
     print(markdown(report))
     print(f"written to {out}/")
 

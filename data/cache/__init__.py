@@ -1,0 +1,1 @@
+"""The preprocessing cache (layout and contract: data/README.md)."""

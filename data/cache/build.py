@@ -1,0 +1,101 @@
+"""Building (or repairing) the cache of one split: ``<key>/<split>/`` shards, targets file and
+``manifest.json``, written last (a split without it is unfinished). Intact files are kept;
+a missing or corrupt one is rebuilt, with a warning naming it."""
+
+from __future__ import annotations
+
+import logging
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+from data import devkit
+from data.cache.format import FORMAT_VERSION, write_json
+from data.cache.maps import ensure_maps, read_maps
+from data.cache.verify import verify_split
+from data.cache.workers import DevkitContext, run_shards
+from data.config import SampleSettings
+from data.targets import write_targets
+
+log = logging.getLogger(__name__)
+
+
+def build_split(
+    dataroot: str | Path,
+    version: str,
+    split: str,
+    key_dir: Path,
+    settings: SampleSettings,
+    shard_size: int = 256,
+    workers: int = 2,
+    skip_errors: bool = False,
+    progress: bool = True,
+    context: DevkitContext | None = None,
+) -> dict:
+    """Build (or repair) the cache of one split; returns its manifest.
+
+    Pass one ``context`` to several calls to load the devkit tables only once.
+    """
+    split_dir = key_dir / split
+    manifest, bad, targets_ok = verify_split(split_dir)
+    if manifest is not None and not bad and targets_ok:
+        _, broken = read_maps(key_dir)
+        if not broken:
+            return manifest
+        if broken != ["*"]:  # the samples are fine, a shared map table is not: rebuild it
+            ensure_maps(key_dir, devkit.check_dataroot(dataroot, version), broken, settings)
+            return manifest
+        log.warning("map tables of %s are missing: rebuilding split %s", key_dir, split)
+        manifest = None
+    for index in bad:
+        log.warning(
+            "cache shard %s failed its checksum (truncated or modified): rebuilding it",
+            split_dir / f"shard-{index:05d}.npz",
+        )
+    if manifest is not None and not targets_ok and not bad:
+        log.warning("targets file in %s failed its checksum: rebuilding it", split_dir)
+
+    started = time.perf_counter()
+    root = devkit.check_dataroot(dataroot, version)
+    tokens = devkit.split_tokens(root, split)
+    chunks = [tokens[i : i + shard_size] for i in range(0, len(tokens), shard_size)]
+    todo = list(range(len(chunks))) if manifest is None else bad
+    split_dir.mkdir(parents=True, exist_ok=True)
+
+    results = {s["index"]: s for s in manifest["shards"]} if manifest else {}
+    workers = context.workers if context is not None else workers
+    if todo:
+        own = context is None
+        context = context or DevkitContext(root, version, key_dir, settings, workers)
+        try:
+            run_shards(context, chunks, todo, str(split_dir), skip_errors, results, progress, split)
+        finally:
+            if own:
+                context.close()
+
+    shards = [results[i] for i in range(len(chunks))]
+    targets = write_targets(root, split, split_dir, shards)
+    skipped = [s for shard in shards for s in shard["skipped"]]
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "key": key_dir.name,
+        "split": split,
+        "dataroot": str(root),
+        "version": version,
+        "settings": settings.as_dict(),
+        "shard_size": shard_size,
+        "counts": {
+            "tokens": len(tokens),
+            "samples": sum(s["count"] for s in shards),
+            "skipped": len(skipped),
+        },
+        "skipped": skipped,
+        "shards": shards,
+        "targets": targets,
+        "bytes": sum(s["bytes"] for s in shards) + targets["bytes"],
+        "build_seconds": round(time.perf_counter() - started, 3),
+        "built_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "workers": workers,
+    }
+    write_json(split_dir / "manifest.json", manifest)
+    return manifest

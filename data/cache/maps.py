@@ -1,0 +1,85 @@
+"""The lane-graph tables of a cache key: ``<key>/maps/<map>.npz`` and ``maps/manifest.json``
+(map name -> sha256). Shared by every split of the key."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+from data import devkit
+from data.cache.format import read_verified_npz, sha256_file, write_json
+from data.config import SampleSettings
+from data.errors import DataError
+from data.lane_graph import MapTable, build_map_table
+
+log = logging.getLogger(__name__)
+
+
+def _manifest(key_dir: Path) -> dict[str, str] | None:
+    path = key_dir / "maps" / "manifest.json"
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def read_maps(key_dir: Path) -> tuple[dict[str, MapTable], list[str]]:
+    """(tables that pass their checksum, names that are missing or fail it; ["*"] when the
+    maps manifest itself is missing). Each file is read and hashed once."""
+    manifest = _manifest(key_dir)
+    if manifest is None:
+        return {}, ["*"]
+    tables, bad = {}, []
+    for name, sha in manifest.items():
+        arrays = read_verified_npz(key_dir / "maps" / f"{name}.npz", sha)
+        if arrays is None:
+            bad.append(name)
+        else:
+            tables[name] = MapTable.from_arrays(arrays)
+    return tables, bad
+
+
+def ensure_maps(
+    key_dir: Path, dataroot: Path, map_names: list[str], settings: SampleSettings
+) -> dict[str, MapTable]:
+    """The tables of ``map_names``, loaded, or built from the map expansion (and recorded)."""
+    mdir = key_dir / "maps"
+    mdir.mkdir(parents=True, exist_ok=True)
+    manifest = _manifest(key_dir) or {}
+    tables = {}
+    for name in sorted(set(map_names)):
+        path = mdir / f"{name}.npz"
+        if name in manifest and path.is_file():
+            arrays = read_verified_npz(path, manifest[name])
+            if arrays is not None:
+                tables[name] = MapTable.from_arrays(arrays)
+                continue
+            log.warning("map table %s failed its checksum: rebuilding it", path)
+        table = build_map_table(
+            devkit.load_map(dataroot, name),
+            resolution=settings.lane_resolution,
+            proximal_radius=settings.proximal_radius,
+            proximal_yaw=settings.proximal_yaw,
+        )
+        table.save(path)
+        manifest[name] = sha256_file(path)
+        write_json(mdir / "manifest.json", manifest)
+        tables[name] = table
+    return tables
+
+
+def require_maps(key_dir: Path) -> dict[str, MapTable]:
+    """Every table of the key, verified; a missing or corrupt one names the fix."""
+    tables, bad = read_maps(key_dir)
+    if bad == ["*"]:
+        raise DataError(
+            f"{key_dir / 'maps' / 'manifest.json'} is missing: run python -m data.preprocess "
+            "to build the cache"
+        )
+    if bad:
+        raise DataError(
+            f"map table {key_dir / 'maps' / bad[0]}.npz is corrupt: delete {key_dir / 'maps'} "
+            "and rerun preprocessing"
+        )
+    return tables
