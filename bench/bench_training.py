@@ -26,6 +26,8 @@ sys.path.insert(0, str(REPO))
 
 
 def _config(family: str, root: str, overrides: list[str]):
+    import train  # noqa: F401 (registers the schema configs/train.yaml names)
+
     with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):
         return compose(
             "train", overrides=[f"model={family}", "seed=0", f"paths.root={root}", *overrides]

@@ -1,14 +1,5 @@
-"""Random horizontal flips of training samples.
-
-A flip mirrors the agent frame across its y axis (x -> -x). Every x-like
-feature changes sign, every heading or yaw rate (measured from +y, positive
-to the left) changes sign, and left and right turns swap. Labels (nearest
-candidate, nearest vector, visit order) are unchanged: a mirror keeps
-distances. ``pose`` is left as it is: a flipped sample is a mirrored world,
-not a place on the map, which is why only training flips.
-
-Flips are applied per sample, before batching, where tensors are small and
-single-threaded work is cheap.
+"""Random horizontal flips of training samples (x -> -x in the agent frame; what changes sign
+and why only training flips: data/README.md), and the (seed, epoch) sampler that decides them.
 """
 
 from __future__ import annotations

@@ -1,14 +1,8 @@
 """Building one prediction sample from the devkit: the compact record stored in the cache.
 
-A record holds what depends on the target (its history and future, the
-surrounding agents, which lane segments are in its crop and how it relates to
-them, its lane candidates) in the agent frame of DESIGN.md: origin at the
-target, heading along +y, cropped to ``SampleSettings.extent``. Lane geometry
-is not copied into the record: it references segment ids of the map's
-``MapTable`` and the loader (``data.scene``) moves those poses into the frame.
-
-Lane and vector yaws are headings relative to the target's heading (0 along +y,
-positive to the left), so a horizontal flip negates them.
+A record holds what depends on the target (history, future, surrounding agents, the lane
+segment ids of its crop and how it relates to them, its lane candidates) in its agent frame,
+cropped to ``SampleSettings.extent``; the lane geometry stays in the map's ``MapTable``.
 """
 
 from __future__ import annotations

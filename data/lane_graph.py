@@ -1,19 +1,6 @@
-"""The lane graph of one map, built once and shared by every sample on that map.
-
-Lanes and lane connectors are discretised at ``resolution`` metres with the
-devkit's arcline-path code and cut into segments of at most ``segment_poses``
-poses. Segments are the lane-graph nodes; ``successor`` edges link a segment to
-the next one of its lane, or the last segment of a lane to the first segment
-of each outgoing lane; ``proximal`` edges link segments that are not
-successors, whose closest poses are within ``proximal_radius`` and whose mean
-headings differ by at most ``proximal_yaw``. Both edge sets are frame
-invariant, so they are computed here once per map and samples take the
-subgraph induced by the segments in their crop.
-
-Geometry stays in global coordinates; a sample stores only segment ids and the
-loader moves the poses into the agent frame. A KD-tree over all poses answers
-the per-sample crop queries.
-"""
+"""``MapTable``: the lane graph of one map (segments of at most ``segment_poses`` poses with
+``successor`` and ``proximal`` edges, global coordinates), built once per cache key from the
+devkit's discretised lanes and shared by every sample on that map (data/README.md)."""
 
 from __future__ import annotations
 

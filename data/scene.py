@@ -1,15 +1,10 @@
 """Decoding a cached record into a torch-geometric ``HeteroData`` sample.
 
-Node types: ``agent`` (surrounding agents), ``lane`` (lane-graph segments),
-``vector`` (5-point lane vectors); edge types ``(lane, successor, lane)``,
-``(lane, proximal, lane)``, ``(agent, near, lane)``. Per-target tensors
-(history, gt, pose, candidates) are graph-level attributes with a leading
-dimension of 1, so PyG's ``Batch`` stacks them; PyG also offsets every
-``edge_index`` by the node counts of the samples before it.
-
-Lane poses come from the map's ``MapTable``: moved into the agent frame here, so
-a sample stores only segment ids. Lane vectors are cut from those poses, 5 at a
-time, and labelled per future step with the vector nearest the ground truth.
+Node types ``agent``, ``lane`` (lane-graph segments), ``vector`` (5-point lane vectors); edge
+types ``(lane, successor, lane)``, ``(lane, proximal, lane)``, ``(agent, near, lane)``.
+Per-target tensors (history, gt, pose, candidates) are graph-level attributes with a leading
+dimension of 1. Lane poses come from the map's ``MapTable``, moved into the agent frame here;
+vectors are labelled per future step with the one nearest the ground truth.
 """
 
 from __future__ import annotations

@@ -1,17 +1,13 @@
 """The proposal store: one member's trajectories for one split, in one .npz file.
 
-Layout (no pickled objects anywhere, so loading cannot run code):
-
 - ``tokens``   [A] unicode, ``"<instance>_<sample>"`` in the split's order
 - ``traj``     [A, P, N, T, 2] float32, GLOBAL coordinates
 - ``prob``     [A, P, N] float32, non-negative, each pass sums to 1
 - ``meta``     0-d unicode: JSON with model, variant, seed, passes, data_hash,
   checkpoint_sha256, split, created
-- ``checksum`` 0-d unicode: sha256 over the four entries above (see ``_digest``)
+- ``checksum`` 0-d unicode: sha256 over the four entries above (``_digest``)
 
-Files are written to a temp name in the same folder and renamed, so a killed
-writer never leaves a half file under the real name; the checksum catches
-flipped bytes and truncation that the zip layer lets through.
+No pickled objects; written under a temp name and renamed.
 """
 
 from __future__ import annotations

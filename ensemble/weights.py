@@ -1,14 +1,6 @@
-"""Optional member weights fitted on a held-out split (train_val).
-
-Choice (documented in the README via evaluate's config): instead of back-propagating
-a non-differentiable selection, fit the mixture weights of q(y) = sum_m w_m q_m(y)
-by maximum likelihood of the held-out ground truth under a Gaussian kernel on ADE:
-q_m(gt) ~ sum_{p,n} prob / P * exp(-ADE(traj, gt)^2 / (2 sigma^2)). The
-log-likelihood is concave in w, so EM on the weights converges to the optimum in
-a few dozen steps and costs nothing next to a sampler. A Dirichlet prior shrinks the
-weights toward uniform. Whether it helps is read off Table I's
-``<method> (fitted member weights)`` row.
-"""
+"""Member weights fitted on a held-out split: EM (MAP, Dirichlet prior) for the mixture
+weights of q(y) = sum_m w_m q_m(y) under an ADE kernel likelihood of the ground truth
+(why this choice: ensemble/README.md)."""
 
 from __future__ import annotations
 

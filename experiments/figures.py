@@ -1,8 +1,7 @@
 """The paper's pictures: Fig. 1 (proposals, Top-5, MBRM-5 over the lane map) and Fig. 2.
 
-Lanes are read straight from the map expansion JSON (polygon layers) and drawn
-with matplotlib patches: no NuScenesMap load (slow) and no descartes (broken
-under shapely 2).
+Map layers are read from the map expansion JSON and drawn as matplotlib patches
+(experiments/README.md says why).
 """
 
 from __future__ import annotations

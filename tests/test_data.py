@@ -366,3 +366,35 @@ def test_lane_graph_follows_the_devkit_map(tiny_datamodule, tiny_world):
         assert abs(wrap_angle(mean[0] - mean[1])) <= np.pi / 4 + 1e-6
     # stop lines and crossings of the map mark some poses; connectors are intersections
     assert table.seg_flags[..., 1].any() and table.lane_intersection.any()
+
+
+def test_loading_a_split_reads_and_hashes_each_file_once(tiny_datamodule, monkeypatch):
+    """setup() checks every shard, map table and targets file exactly once (and keeps the
+    bytes it checked), instead of hashing a shard to verify it and again to load it."""
+    import data.cache.maps as maps
+    import data.cache.verify as verify
+
+    seen: list[str] = []
+
+    def spy(module, name):
+        real = getattr(module, name)
+
+        def counted(path, *args):
+            seen.append(str(path))
+            return real(path, *args)
+
+        monkeypatch.setattr(module, name, counted)
+
+    spy(verify, "read_verified_npz")
+    spy(verify, "sha256_file")
+    spy(maps, "read_verified_npz")
+    dm = NuScenesDataModule(
+        dataroot=str(tiny_datamodule.dataroot),
+        cache_root=str(tiny_datamodule.cache_root),
+        shard_size=tiny_datamodule.shard_size,
+        progress=False,
+    )
+    dm.setup()
+    files = [str(p) for p in dm.key_dir.rglob("*.npz")]
+    assert sorted(seen) == sorted(files)  # every cache file, each once
+    assert len(dm.dataset("train")) > 0

@@ -38,3 +38,20 @@ def test_extra_dims_are_carried():
     out = local_to_global(xy, pose)
     assert out.shape == xy.shape
     torch.testing.assert_close(local_to_global(xy[:, 1], pose), out[:, 1])
+
+
+def test_numpy_arrays_and_one_pose_for_all_points():
+    """The same transform on numpy arrays (preprocessing): one pose [3] for a whole [..., 2]."""
+    rng = np.random.default_rng(1)
+    pose = np.array([350.0, -20.0, 2.2])
+    xy = rng.normal(0, 30, (4, 7, 2))
+    translation, rotation = [pose[0], pose[1], 0.0], _quaternion(pose[2])
+    local = global_to_local(xy, pose)
+    assert isinstance(local, np.ndarray) and local.shape == xy.shape
+    for row in range(4):
+        expected = convert_global_coords_to_local(xy[row], translation, rotation)
+        np.testing.assert_allclose(local[row], expected, atol=1e-9)
+    np.testing.assert_allclose(local_to_global(local, pose), xy, atol=1e-9)
+    torch.testing.assert_close(
+        global_to_local(torch.tensor(xy), torch.tensor(pose)), torch.tensor(local)
+    )

@@ -238,3 +238,26 @@ def test_multirun_through_the_submitit_launcher(tmp_path):
         member = tmp_path / "members" / "cv" / "deterministic" / f"seed={seed}"
         assert load_proposals(member / "proposals" / "val.npz").traj.shape[-1] == 2
     assert list((tmp_path / "sweep" / ".submitit").glob("*/*_result.pkl"))  # submitit ran them
+
+
+def test_progress_off_a_terminal_is_a_few_lines(root, capsys):
+    """Under pytest stderr is no terminal: Lightning's bar gives way to LogLines (a line per
+    epoch and at most one per LOG_INTERVAL_S); the proposal bars draw a few times each."""
+    _train(root, "model=cv", "seed=7", "trainer.enable_progress_bar=true")
+    captured = capsys.readouterr()
+    lines = [line for line in captured.out.splitlines() if line.startswith("epoch ")]
+    assert lines and lines[-1].startswith("epoch 1/1: done")
+    assert (captured.out + captured.err).count("\r") <= 8  # 2 splits: draw, close, clear
+
+
+def test_tqdm_bars_are_throttled_off_a_terminal():
+    import io
+
+    from common.progress import LOG_INTERVAL_S, progress_bar
+
+    stream = io.StringIO()  # not a terminal
+    with progress_bar(range(10_000), file=stream) as bar:
+        assert bar.mininterval == LOG_INTERVAL_S
+        for _ in bar:
+            pass
+    assert stream.getvalue().count("\r") <= 3  # first draw, (maybe one refresh), the last
