@@ -11,7 +11,7 @@ from pathlib import Path
 
 from data import devkit
 from data.cache.format import FORMAT_VERSION, write_json
-from data.cache.maps import ensure_maps, read_maps
+from data.cache.maps import bad_maps, ensure_maps
 from data.cache.verify import verify_split
 from data.cache.workers import DevkitContext, run_shards
 from data.config import SampleSettings
@@ -39,7 +39,7 @@ def build_split(
     split_dir = key_dir / split
     manifest, bad, targets_ok = verify_split(split_dir)
     if manifest is not None and not bad and targets_ok:
-        _, broken = read_maps(key_dir)
+        broken = bad_maps(key_dir)
         if not broken:
             return manifest
         if broken != ["*"]:  # the samples are fine, a shared map table is not: rebuild it

@@ -40,6 +40,20 @@ def read_maps(key_dir: Path) -> tuple[dict[str, MapTable], list[str]]:
     return tables, bad
 
 
+def bad_maps(key_dir: Path) -> list[str]:
+    """Names of map tables that are missing or fail their checksum (["*"]: no manifest);
+    hashes each file once, loads nothing."""
+    manifest = _manifest(key_dir)
+    if manifest is None:
+        return ["*"]
+    return [
+        name
+        for name, sha in manifest.items()
+        if not (key_dir / "maps" / f"{name}.npz").is_file()
+        or sha256_file(key_dir / "maps" / f"{name}.npz") != sha
+    ]
+
+
 def ensure_maps(
     key_dir: Path, dataroot: Path, map_names: list[str], settings: SampleSettings
 ) -> dict[str, MapTable]:
