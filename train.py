@@ -37,7 +37,6 @@ from common.settings import PathsConfig, build, check_settings, setting, typed
 from data.cache.format import sha256_file
 from data.config import DataConfig
 from data.devkit import SPLITS
-from data.frames import local_to_global
 
 MEMBER_FILE = "member.yaml"
 
@@ -286,16 +285,17 @@ def build_trainer(
 
 @torch.no_grad()
 def predict_split(model, datamodule, split: str, passes: int, seed: int, device: torch.device):
-    """All proposals of one split in the split's order, in global coordinates."""
-    torch.manual_seed(seed)  # MC-dropout passes are reproducible too
+    """All proposals of one split in the split's order, in global coordinates; each batch is
+    seeded on its own (ensemble.inference), so the in-memory predictor reproduces them."""
+    from ensemble.inference import member_proposals
+
     model.eval().to(device)
     tokens, trajs, probs = [], [], []
     batches = datamodule.predict_dataloader(split)
     for batch in progress_bar(batches, desc=f"proposals {split}", leave=False):
-        batch = batch.to(device)
-        traj, prob = model.predict_proposals(batch, passes=passes)  # [B,P,N,T,2], [B,P,N]
-        trajs.append(local_to_global(traj.double(), batch.pose.double()).float().cpu())
-        probs.append(prob.float().cpu())
+        traj, prob = member_proposals(model, batch.to(device), passes, seed)
+        trajs.append(traj.cpu())
+        probs.append(prob.cpu())
         tokens.extend(batch.tokens)
     return tokens, torch.cat(trajs).numpy(), torch.cat(probs).numpy()
 

@@ -94,8 +94,11 @@ class DevkitReader:
         feats[~mask] = 0.0
         return feats, mask
 
-    def read(self, token: str) -> dict:
-        """Target, future and surrounding agents of ``token``; raises SampleError."""
+    def read(self, token: str, require_future: bool = True) -> dict:
+        """Target, future and surrounding agents of ``token``; raises SampleError.
+
+        Without ``require_future`` a target whose future is not (fully) annotated gets a
+        stationary placeholder future: forecasting never reads it, only training labels do."""
         try:
             instance, sample = token.split("_")
         except ValueError:
@@ -106,9 +109,12 @@ class DevkitReader:
             raise SampleError(token, "no sample_annotation for this instance and sample") from None
         pose = np.array([*ann["translation"][:2], quaternion_yaw(ann["rotation"])], float)
         future = self.helper.get_future_for_agent(instance, sample, 6.0, in_agent_frame=False)
-        if len(future) < FUTURE_STEPS:
+        if len(future) >= FUTURE_STEPS:
+            gt_global = np.asarray(future[:FUTURE_STEPS], float)
+        elif not require_future:
+            gt_global = np.repeat(pose[None, :2], FUTURE_STEPS, axis=0)
+        else:
             raise SampleError(token, f"the future has {len(future)} of {FUTURE_STEPS} steps")
-        gt_global = np.asarray(future[:FUTURE_STEPS], float)
         hist, hist_mask = self._history(instance, sample, pose)
         agents, agents_mask, agents_type, agents_now = self._agents(instance, sample, pose)
         return {

@@ -77,14 +77,7 @@ def pool(
     """Concatenate all members' passes and modes with weights w_m * prob / P_m."""
     if len(proposal_sets) == 0:
         raise EnsembleError("empty ensemble: nothing to pool")
-    count = len(proposal_sets)
-    weights = (
-        np.full(count, 1.0 / count)
-        if member_weights is None
-        else check_member_weights(member_weights, count)
-    )
     first = proposal_sets[0]
-    trajs, probs, sources = [], [], []
     for index, member in enumerate(proposal_sets):
         if member.tokens != first.tokens:
             raise EnsembleError(
@@ -96,13 +89,40 @@ def pool(
                 f"pool: member {index} ({member.path}) has horizon {member.traj.shape[3]} "
                 f"but member 0 has {first.traj.shape[3]}"
             )
-        agents, passes, modes = member.prob.shape
+    return pool_tensors(
+        list(first.tokens),
+        [torch.from_numpy(np.asarray(m.traj, dtype=np.float32)) for m in proposal_sets],
+        [torch.from_numpy(np.asarray(m.prob, dtype=np.float32)) for m in proposal_sets],
+        member_weights,
+    )
+
+
+def pool_tensors(
+    tokens: list[str],
+    trajs: Sequence[torch.Tensor],
+    probs: Sequence[torch.Tensor],
+    member_weights: Sequence[float] | None = None,
+) -> PooledSet:
+    """``pool`` on members' tensors (traj [A, P, N, T, 2], prob [A, P, N], float32, any device):
+    the in-memory predictor pools here, the proposal files through ``pool``."""
+    count = len(trajs)
+    weights = (
+        np.full(count, 1.0 / count)
+        if member_weights is None
+        else check_member_weights(member_weights, count)
+    )
+    pooled_traj, pooled_weight, sources = [], [], []
+    for index, (traj, prob) in enumerate(zip(trajs, probs)):
+        agents, passes, modes = prob.shape
         # Renormalise each pass exactly (files allow a small tolerance) before weighting.
-        prob = member.prob / member.prob.sum(axis=2, keepdims=True)
-        trajs.append(member.traj.reshape(agents, passes * modes, *member.traj.shape[3:]))
-        probs.append((weights[index] / passes) * prob.reshape(agents, passes * modes))
+        prob = prob / prob.sum(dim=2, keepdim=True)
+        pooled_traj.append(traj.reshape(agents, passes * modes, *traj.shape[3:]))
+        pooled_weight.append(float(weights[index] / passes) * prob.reshape(agents, passes * modes))
         pass_ids = np.repeat(np.arange(passes), modes)
         sources.append(np.stack([np.full(passes * modes, index), pass_ids], axis=1))
-    traj = torch.from_numpy(np.concatenate(trajs, axis=1).astype(np.float32))
-    weight = torch.from_numpy(np.concatenate(probs, axis=1).astype(np.float32))
-    return PooledSet(list(first.tokens), traj, weight, np.concatenate(sources, axis=0))
+    return PooledSet(
+        list(tokens),
+        torch.cat(pooled_traj, dim=1).float(),
+        torch.cat(pooled_weight, dim=1).float(),
+        np.concatenate(sources, axis=0),
+    )

@@ -54,6 +54,16 @@ def bad_maps(key_dir: Path) -> list[str]:
     ]
 
 
+def build_table(dataroot: Path, map_name: str, settings: SampleSettings) -> MapTable:
+    """The lane-graph table of one map, from the devkit's map expansion."""
+    return build_map_table(
+        devkit.load_map(dataroot, map_name),
+        resolution=settings.lane_resolution,
+        proximal_radius=settings.proximal_radius,
+        proximal_yaw=settings.proximal_yaw,
+    )
+
+
 def ensure_maps(
     key_dir: Path, dataroot: Path, map_names: list[str], settings: SampleSettings
 ) -> dict[str, MapTable]:
@@ -70,12 +80,7 @@ def ensure_maps(
                 tables[name] = MapTable.from_arrays(arrays)
                 continue
             log.warning("map table %s failed its checksum: rebuilding it", path)
-        table = build_map_table(
-            devkit.load_map(dataroot, name),
-            resolution=settings.lane_resolution,
-            proximal_radius=settings.proximal_radius,
-            proximal_yaw=settings.proximal_yaw,
-        )
+        table = build_table(dataroot, name, settings)
         table.save(path)
         manifest[name] = sha256_file(path)
         write_json(mdir / "manifest.json", manifest)

@@ -1,0 +1,78 @@
+"""A trained member as the in-memory predictor loads it: ``member.yaml`` and its best checkpoint,
+checked before anything is loaded (complete, not stale, from the expected data)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+from data.cache.format import sha256_file
+from ensemble.errors import MemberMismatchError, MissingMemberError
+from ensemble.members import MemberSpec
+
+MEMBER_FILE = "member.yaml"
+BEST = Path("checkpoints") / "best.ckpt"
+
+
+@dataclass(frozen=True)
+class MemberCheckpoint:
+    """What member.yaml says about a member, and where its weights are."""
+
+    spec: MemberSpec
+    directory: Path
+    target: str  # the LightningModule class (config.model.module._target_)
+    passes: int  # forward passes at prediction (MC dropout: P > 1)
+    modes: int | None  # proposals per pass (None: the config does not say)
+    data_hash: str
+    checkpoint_sha256: str
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.directory / BEST
+
+    @property
+    def proposals(self) -> int | None:
+        return None if self.modes is None else self.passes * self.modes
+
+
+def read_member(directory: str | Path, spec: MemberSpec | None = None) -> MemberCheckpoint:
+    """The checked record of the member at ``directory``; one line when it is missing,
+    incomplete or stale (its best.ckpt is not the one member.yaml was written for)."""
+    directory = Path(directory)
+    command = f"run `{spec.train_command()}`" if spec else "train it with train.py"
+    if not directory.is_dir():
+        raise MissingMemberError(f"member {directory} is missing: {command}")
+    path = directory / MEMBER_FILE
+    if not path.is_file():
+        raise MissingMemberError(
+            f"member {directory} is incomplete (no {MEMBER_FILE}): {command} (it resumes)"
+        )
+    try:
+        record = yaml.safe_load(path.read_text()) or {}
+        member, config = record["member"], record["config"]
+        found = MemberSpec(str(member["model"]), str(member["variant"]), int(member["seed"]))
+        target = str(config["model"]["module"]["_target_"])
+        passes = int(config["variant"]["passes"])
+        modes = config["model"]["module"].get("num_modes")
+        data_hash, sha = str(record["data_hash"]), str(record["checkpoint_sha256"])
+    except (yaml.YAMLError, KeyError, TypeError, ValueError) as error:
+        raise MissingMemberError(
+            f"{path} is not a member file train.py wrote ({type(error).__name__}: {error}); "
+            f"retrain the member with force=true"
+        ) from None
+    if spec is not None and found != spec:
+        raise MemberMismatchError(f"{path} describes {found}, but it sits in {spec}'s folder")
+    best = directory / BEST
+    if not best.is_file():
+        raise MissingMemberError(f"member {directory} has no {BEST}: {command} (force=true)")
+    if sha256_file(best) != sha:
+        raise MemberMismatchError(
+            f"{best} is not the checkpoint {path} was written for (sha256 differs): the member "
+            f"is stale; retrain it (`python train.py model={found.model} variant={found.variant} "
+            f"seed={found.seed} force=true`)"
+        )
+    return MemberCheckpoint(
+        found, directory, target, passes, None if modes is None else int(modes), data_hash, sha
+    )
