@@ -21,23 +21,16 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import lightning as L
-import torch
 import yaml
 from hydra.core.config_store import ConfigStore
-from lightning.fabric.utilities.exceptions import MisconfigurationException
-from lightning.pytorch.callbacks import Callback, ModelCheckpoint, ProgressBar
-from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from common.entry import program
 from common.errors import SettingError, UsageError
-from common.progress import LOG_INTERVAL_S, on_terminal, progress_bar
 from common.settings import PathsConfig, build, check_settings, setting, typed
 from data.cache.format import sha256_file
 from data.config import DataConfig
 from data.devkit import SPLITS
-from data.frames import local_to_global
 
 MEMBER_FILE = "member.yaml"
 
@@ -109,76 +102,6 @@ class TrainConfig:
 ConfigStore.instance().store(name="train_schema", node=TrainConfig)
 
 
-class EpochSeed(Callback):
-    """Reseed every RNG at the start of each epoch from (seed, epoch).
-
-    Shuffling, flips and dropout then depend only on the epoch, so a run
-    resumed from last.ckpt reproduces the uninterrupted one exactly on CPU.
-    """
-
-    def __init__(self, seed: int) -> None:
-        self.seed = seed
-
-    def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        L.seed_everything(self.seed * 100_003 + trainer.current_epoch, workers=True, verbose=False)
-
-
-class LogLines(ProgressBar):
-    """Lightning's progress off a terminal: a line every LOG_INTERVAL_S seconds and one per
-    epoch, instead of a bar redrawn at every step (which floods CI and SLURM logs)."""
-
-    def __init__(self, interval: float = LOG_INTERVAL_S) -> None:
-        super().__init__()
-        self.interval = interval
-        self.enabled = True
-        self._last = 0.0
-
-    def disable(self) -> None:
-        self.enabled = False
-
-    def enable(self) -> None:
-        self.enabled = True
-
-    def _line(self, trainer, pl_module, text: str, force: bool = False) -> None:
-        now = time.monotonic()
-        if not self.enabled or not (force or now - self._last >= self.interval):
-            return
-        self._last = now
-        shown = {
-            k: f"{v:.4g}" if isinstance(v, float) else v
-            for k, v in self.get_metrics(trainer, pl_module).items()
-            if k != "v_num"
-        }
-        metrics = ", ".join(f"{k} {v}" for k, v in shown.items())
-        print(f"epoch {trainer.current_epoch + 1}/{trainer.max_epochs}: {text} {metrics}".rstrip())
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        self._line(trainer, pl_module, f"train batch {batch_idx + 1}/{self.total_train_batches}")
-
-    def on_train_epoch_end(self, trainer, pl_module) -> None:
-        self._line(trainer, pl_module, "done", force=True)
-
-
-class Throughput(Callback):
-    """Training samples per second, measured over the fitted epochs."""
-
-    def __init__(self) -> None:
-        self.samples = 0
-        self.seconds = 0.0
-        self._start = 0.0
-
-    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
-        self._start = time.perf_counter()
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        self.seconds += time.perf_counter() - self._start
-        self.samples += batch.size
-
-    @property
-    def samples_per_second(self) -> float | None:
-        return self.samples / self.seconds if self.seconds > 0 else None
-
-
 def git_commit() -> str:
     try:
         out = subprocess.run(
@@ -234,72 +157,6 @@ def check_config(cfg: DictConfig) -> None:
         )
 
 
-def build_trainer(
-    cfg: DictConfig, member_dir: Path, throughput: Throughput, model: L.LightningModule
-) -> tuple[L.Trainer, ModelCheckpoint]:
-    checkpoint = ModelCheckpoint(
-        dirpath=member_dir / "checkpoints",
-        filename="best",
-        monitor=cfg.monitor,
-        mode="min",
-        save_top_k=1,
-        enable_version_counter=False,
-        save_on_train_epoch_end=True,  # after validation: the epoch is complete when resumed
-    )
-    # Every epoch's end, for resuming. Not ModelCheckpoint(save_last=True): since Lightning
-    # 2.6 that writes last.ckpt only when the monitored metric improves, so a run killed
-    # after its best epoch would redo every later epoch.
-    latest = ModelCheckpoint(
-        dirpath=member_dir / "checkpoints",
-        filename="last",
-        monitor=None,
-        save_top_k=1,
-        enable_version_counter=False,
-        save_on_train_epoch_end=True,
-    )
-    callbacks = [checkpoint, latest, EpochSeed(cfg.seed), throughput]
-    callbacks += [
-        build(extra, f"extra_callbacks[{i}]") for i, extra in enumerate(cfg.extra_callbacks)
-    ]
-    if cfg.trainer.enable_progress_bar and not on_terminal():
-        callbacks.append(LogLines())  # replaces Lightning's bar (see LogLines)
-    trainer_args = OmegaConf.to_container(cfg.trainer, resolve=True)
-    if not model.automatic_optimization:  # e.g. the cv floor: nothing to clip
-        trainer_args.pop("gradient_clip_val", None)
-    try:
-        trainer = L.Trainer(
-            **trainer_args,
-            max_epochs=cfg.model.max_epochs,
-            default_root_dir=str(member_dir),
-            logger=TensorBoardLogger(
-                str(member_dir), name="tb", version="", default_hp_metric=False
-            ),
-            callbacks=callbacks,
-        )
-    except (MisconfigurationException, TypeError, ValueError) as error:  # Lightning refusing
-        # a trainer.* value or combination (its constructor only checks its arguments)
-        raise SettingError(
-            f"bad trainer setting: {' '.join(str(error).split())} (fix the trainer.* overrides)"
-        ) from error
-    return trainer, checkpoint
-
-
-@torch.no_grad()
-def predict_split(model, datamodule, split: str, passes: int, seed: int, device: torch.device):
-    """All proposals of one split in the split's order, in global coordinates."""
-    torch.manual_seed(seed)  # MC-dropout passes are reproducible too
-    model.eval().to(device)
-    tokens, trajs, probs = [], [], []
-    batches = datamodule.predict_dataloader(split)
-    for batch in progress_bar(batches, desc=f"proposals {split}", leave=False):
-        batch = batch.to(device)
-        traj, prob = model.predict_proposals(batch, passes=passes)  # [B,P,N,T,2], [B,P,N]
-        trajs.append(local_to_global(traj.double(), batch.pose.double()).float().cpu())
-        probs.append(prob.float().cpu())
-        tokens.extend(batch.tokens)
-    return tokens, torch.cat(trajs).numpy(), torch.cat(probs).numpy()
-
-
 def write_member_file(member_dir: Path, content: dict) -> None:
     tmp = member_dir / f".{MEMBER_FILE}.tmp"
     tmp.write_text(OmegaConf.to_yaml(OmegaConf.create(content)))
@@ -307,9 +164,8 @@ def write_member_file(member_dir: Path, content: dict) -> None:
 
 
 def train_member(cfg: DictConfig) -> Path:
-    from ensemble.proposals import save_proposals
-
     check_config(cfg)
+
     member_dir = Path(cfg.member_dir)
     splits = list(cfg.predict_splits)
     label = f"{cfg.model.name}/{cfg.variant.name}/seed={cfg.seed}"
@@ -326,9 +182,13 @@ def train_member(cfg: DictConfig) -> Path:
             f"train.py: member {label} is complete at {member_dir}; skipping (force=true retrains)"
         )
         return member_dir
-    if cfg.force and member_dir.exists():
-        shutil.rmtree(member_dir)
-    member_dir.mkdir(parents=True, exist_ok=True)
+    member_dir.mkdir(parents=True, exist_ok=True)  # an uncreatable folder fails before the work
+    # Lightning and torch load only now: a bad command or a complete member is answered fast.
+    import lightning as L
+    import torch
+
+    from ensemble.proposals import save_proposals
+    from training import Throughput, build_trainer, predict_split
 
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
@@ -339,6 +199,9 @@ def train_member(cfg: DictConfig) -> Path:
 
     throughput = Throughput()
     trainer, checkpoint = build_trainer(cfg, member_dir, throughput, model)
+    if cfg.force:  # only now that everything is built: a failed start keeps the old member
+        shutil.rmtree(member_dir)
+        member_dir.mkdir(parents=True)
     last = member_dir / "checkpoints" / "last.ckpt"
     resume = str(last) if last.exists() else None
     if resume:

@@ -123,10 +123,9 @@ def program(
         )(job)
 
         def main() -> None:
-            if not full_error():
-                # Hydra then raises its composition errors (unknown config names, bad values,
-                # an uncreatable run folder) instead of printing a multi-line report.
-                os.environ["HYDRA_FULL_ERROR"] = "1"
+            # Hydra then raises its composition errors (unknown config names, bad values, an
+            # uncreatable run folder) instead of printing a multi-line report of its own.
+            os.environ["HYDRA_FULL_ERROR"] = "1"
             with one_line_errors(name):
                 run_hydra()
 

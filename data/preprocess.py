@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
@@ -15,7 +16,7 @@ from omegaconf import MISSING, DictConfig
 from common.entry import program
 from common.settings import PathsConfig, build, check_settings, setting
 from data.config import DataConfig
-from data.devkit import SPLITS
+from data.devkit import SPLITS, check_dataroot
 
 
 @dataclass
@@ -32,6 +33,8 @@ ConfigStore.instance().store(name="preprocess_schema", node=PreprocessConfig)
 
 def run(cfg: DictConfig) -> list[dict]:
     check_settings(cfg, PreprocessConfig)
+    if cfg.data.synthetic is None or Path(cfg.data.dataroot).exists():
+        check_dataroot(cfg.data.dataroot, cfg.data.version)  # fails before Lightning loads
     dm = build(cfg.data, "data")
     dm.ensure_world()
     with dm.devkit_context() as context:

@@ -8,10 +8,10 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, ListConfig
 
+from common.config_groups import group_config
 from common.errors import SettingError
 from common.settings import PathsConfig, check_settings, setting, typed
 from data.devkit import SPLITS
-from experiments.samplers import sampler_config
 
 
 @dataclass
@@ -143,7 +143,7 @@ def check_evaluate_config(cfg: DictConfig) -> None:
             f"figure1.tokens={tokens!r} is not auto or a list of '<instance>_<sample>' tokens"
         )
     for sampler in samplers_named(cfg):
-        sampler_config(sampler)  # an unknown name fails here, before any work
+        group_config("sampler", sampler)  # an unknown name fails here, before any work
 
 
 def samplers_named(cfg: DictConfig) -> list[str]:

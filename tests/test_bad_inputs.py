@@ -628,3 +628,21 @@ def test_a_file_in_the_way_is_named(tmp_path):
     line = error_line(error)
     assert f"{blocker} is a file" in line and "paths.root" in line
     assert error_line(RuntimeError("a bug")) is None  # bugs keep their traceback
+
+
+def test_developers_get_the_traceback_with_mbrm_full_error(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(REPO), "MBRM_FULL_ERROR": "1"}
+    done = subprocess.run(
+        [sys.executable, "-m", "data.preprocess", "data=nosuch", f"paths.root={tmp_path}"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode != 0
+    assert "Traceback" in done.stderr and "MissingConfigException" in done.stderr

@@ -102,6 +102,9 @@ def test_member_trained_with_another_config_is_refused_not_reused(tmp_path):
     with pytest.raises(UsageError, match=r"another config \(model.max_epochs differ\)"):
         _train(tmp_path, "model=cv", "seed=0", "model.max_epochs=2")
     assert (member / "member.yaml").stat().st_mtime_ns == stamp  # nothing lost
+    with pytest.raises(UsageError, match="bad trainer setting"):  # force, but a bad start
+        _train(tmp_path, "model=cv", "seed=0", "force=true", "trainer.devices=abc")
+    assert (member / "member.yaml").stat().st_mtime_ns == stamp  # the old member is kept
     _train(tmp_path, "model=cv", "seed=0", "model.max_epochs=2", "force=true")
     assert (member / "member.yaml").stat().st_mtime_ns != stamp
 
