@@ -93,8 +93,23 @@ class SweepBase:
 class Table2Config:
     name: str = "table2"
     default_name: str = MISSING
-    method: str = "mbrm"
+    methods: list[str] = setting(["mbrm_paper", "mbrm"])
     compositions: list[str] = MISSING
+
+
+@dataclass
+class PaperSensitivityConfig:
+    """Algorithm 1 (``solver``) over a grid of its settings, next to ``reference``."""
+
+    name: str = "paper_sensitivity"
+    default_name: str = MISSING
+    solver: str = "mbrm_paper"
+    reference: str = "mbrm"
+    steps: list[int] = setting([256, 1024], ge=1, each=True)
+    lr: list[float] = setting([0.1, 0.5], gt=0, each=True)
+    init: list[str] = setting(
+        ["proposals", "gaussian"], choices=("proposals", "gaussian"), each=True
+    )
 
 
 @dataclass
@@ -112,6 +127,7 @@ EXPERIMENT_SCHEMAS = {
     "table1": Table1Config,
     "table2": Table2Config,
     "proposal_sweep": ProposalSweepConfig,
+    "paper_sensitivity": PaperSensitivityConfig,
 }
 
 ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
@@ -155,7 +171,9 @@ def samplers_named(cfg: DictConfig) -> list[str]:
         names.append(cfg.submission_options.method)
     experiment = cfg.experiment
     if experiment.name == "table2":
-        names.append(experiment.method)
+        names += list(experiment.methods)
+    if experiment.name == "paper_sensitivity":
+        names += [experiment.solver, experiment.reference]
     if experiment.name == "proposal_sweep":
         names += [*experiment.methods, experiment.base.method]
     return names

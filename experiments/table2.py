@@ -1,4 +1,5 @@
-"""Table II: ensemble compositions (configs/ensemble/*.yaml), each with the same sampler."""
+"""Table II: ensemble compositions (configs/ensemble/*.yaml), each with the same samplers
+(the paper's "ours" is Algorithm 1, mbrm_paper; mbrm is the project's k-median solver)."""
 
 from __future__ import annotations
 
@@ -9,11 +10,10 @@ from experiments.workbench import Outcome, Workbench, members_record, row
 
 
 def run_table2(bench: Workbench) -> Outcome:
-    """One sampler (``experiment.method``) on each ensemble of ``experiment.compositions``."""
+    """Each sampler of ``experiment.methods`` on each ensemble of ``experiment.compositions``."""
     cfg = bench.cfg
     split = cfg.split
-    method = cfg.experiment.method
-    sampler = bench.sampler(method)
+    samplers = {method: bench.sampler(method) for method in cfg.experiment.methods}
     rows: list[dict] = []
     all_members: dict[MemberSpec, LoadedMember] = {}
     for name in progress_bar(cfg.experiment.compositions, desc="compositions"):
@@ -22,18 +22,19 @@ def run_table2(bench: Workbench) -> Outcome:
         all_members.update({m.spec: m for m in members})
         scorer = bench.scorer(members, split)
         pooled = bench.pooled(members, scorer)
-        for k in bench.ks:
-            selection = bench.select(sampler, pooled, k)
-            rows.append(
-                row(
-                    method,
-                    name,
-                    k,
-                    scorer.score(selection, k),
-                    proposals=pooled.num_proposals,
-                    q_risk=bench.risk(selection, pooled),
+        for method, sampler in samplers.items():
+            for k in bench.ks:
+                selection = bench.select(sampler, pooled, k)
+                rows.append(
+                    row(
+                        method,
+                        name,
+                        k,
+                        scorer.score(selection, k),
+                        proposals=pooled.num_proposals,
+                        q_risk=bench.risk(selection, pooled),
+                    )
                 )
-            )
     results = {
         "name": None,
         "experiment": "table2",

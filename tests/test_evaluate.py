@@ -121,14 +121,46 @@ def test_table2_compositions(world):
             root,
             *CHEAP,
             "experiment=table2",
-            "experiment.method=topk",
+            "experiment.methods=[topk,mbrm]",
             "experiment.compositions=[1x_mixed,3x_pgp,dropout_pgp,4x_mixed]",
         )
     )
     rows = json.loads((final / "results.json").read_text())["rows"]
     proposals = {r["ensemble"]: r["proposals"] for r in rows}
     assert proposals == {"1x_mixed": 30, "3x_pgp": 30, "dropout_pgp": 30, "4x_mixed": 120}
-    assert len(rows) == 4 * 3
+    assert len(rows) == 4 * 2 * 3
+    assert {r["method"] for r in rows} == {"topk", "mbrm"}
+
+
+def test_table2_and_sweep_default_to_both_mbrm_solvers():
+    """The paper's "ours" is Algorithm 1: Table II and Fig. 2 run it beside our solver."""
+    for experiment, key in (("table2", "methods"), ("proposal_sweep", "methods")):
+        cfg = make_cfg(Path("unused"), f"experiment={experiment}")
+        assert {"mbrm_paper", "mbrm"} <= set(cfg.experiment[key])
+
+
+def test_paper_sensitivity_grid(world):
+    root, _ = world
+    final = evaluate.run(
+        make_cfg(
+            root,
+            *CHEAP,
+            "ensemble=1x_mixed",
+            "experiment=paper_sensitivity",
+            "experiment.steps=[4,8]",
+            "k=[1,5]",
+        )
+    )
+    rows = json.loads((final / "results.json").read_text())["rows"]
+    paper = [r for r in rows if r["method"].startswith("mbrm_paper")]
+    assert len(paper) == 2 * 2 * 2 * 2  # steps x lr x init x k
+    assert {(r["steps"], r["lr"], r["init"]) for r in paper} == {
+        (s, lr, i) for s in (4, 8) for lr in (0.1, 0.5) for i in ("proposals", "gaussian")
+    }
+    reference = [r for r in rows if r["method"] == "mbrm"]
+    assert [r["k"] for r in reference] == [1, 5]
+    for r in rows:
+        assert r["seconds"] >= 0 and r["q_risk"] > 0 and r["minADE"] > 0 and r["minFDE"] > 0
 
 
 def test_proposal_sweep_says_when_fewer_seeds_exist(world):

@@ -5,5 +5,5 @@ default_name: proposal_sweep
 families: [lapred, laformer, pgp]
 variant: deterministic
 max_members_per_family: 6    # fewer seeds on disk: the sweep stops there and says so
-methods: [topk, mbrm]
+methods: [topk, mbrm_paper, mbrm]   # mbrm_paper: Algorithm 1 (the paper's); mbrm: ours
 base: {model: pgp, seed: 0, method: topk}
