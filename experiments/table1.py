@@ -103,7 +103,8 @@ def run_table1(bench: Workbench) -> Outcome:
 
 
 def family_topk_rows(bench: Workbench, specs: list[MemberSpec], split: str) -> list[dict]:
-    """Each member family's own Top-k (its own probabilities), mean ± std over its seeds."""
+    """Each member family's own Top-k (its own probabilities): mean ± std over its seeds, and
+    its best seed at each k (lowest minADE_k)."""
     families: dict[str, list[MemberSpec]] = {}
     for spec in specs:
         families.setdefault(spec.family, []).append(spec)
@@ -124,6 +125,17 @@ def family_topk_rows(bench: Workbench, specs: list[MemberSpec], split: str) -> l
                     k,
                     aggregate_over_seeds(per_seed),
                     seeds=[s.seed for s in family_specs],
+                )
+            )
+            # The paper reports the best of its runs: the seed with the lowest minADE_k.
+            best = min(range(len(per_seed)), key=lambda i: per_seed[i]["minADE"])
+            rows.append(
+                row(
+                    f"{bench.cfg.member_method} (best seed)",
+                    family,
+                    k,
+                    per_seed[best],
+                    seed=family_specs[best].seed,
                 )
             )
     return rows

@@ -71,6 +71,9 @@ def test_table1_writes_the_documented_tables(world):
         for family in ("lapred", "laformer", "pgp"):
             assert by[("topk", family, k)]["seeds"] == [0, 1, 2, 3]
             assert by[("topk", family, k)]["minADE_std"] >= 0
+            best = by[("topk (best seed)", family, k)]
+            assert best["seed"] in (0, 1, 2, 3)
+            assert best["minADE"] <= by[("topk", family, k)]["minADE"] + 1e-9
         assert by[("oracle", "true distribution", k)]["true_minADE"] is not None
         assert float(results["nms_threshold"][str(k)]) in (1.0, 3.0)
         tried = results["nms_tuning"]["minADE"][f"k={k}"]  # threshold -> train_val minADE_k
