@@ -77,3 +77,18 @@ def test_tables_show_every_metric_with_a_value():
     lines = to_csv(ROWS).splitlines()
     assert lines[0].startswith("method,ensemble,k,minADE") and lines[0].endswith("q_risk")
     assert len(lines) == 3
+
+
+def test_member_report_is_written_atomically(tmp_path):
+    from experiments import member_report
+    from tests.fixtures.ensemble import fabricate_world
+
+    fabricate_world(tmp_path, agents=5, seeds=2, splits=("val",))
+    report = member_report.build_report(tmp_path, "val")
+    assert set(report["families"]) == {"lapred", "laformer", "pgp"}
+    assert {p["pair"] for p in report["diversity"]} >= {"lapred / pgp", "pgp / pgp (other seed)"}
+    out = member_report.write(tmp_path, report)
+    first = (out / "table.md").read_text()
+    assert "| lapred | 2 |" in first
+    member_report.write(tmp_path, report)  # replaces the folder, leaves no temp folders
+    assert sorted(p.name for p in out.parent.iterdir()) == ["members"]
