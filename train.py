@@ -16,57 +16,90 @@ import json
 import shutil
 import subprocess
 import time
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
-import hydra
-import lightning as L
-import torch
 import yaml
-from lightning.pytorch.callbacks import Callback, ModelCheckpoint
-from lightning.pytorch.loggers import TensorBoardLogger
-from omegaconf import DictConfig, OmegaConf
-from tqdm import tqdm
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
 
-from cli import UsageError, exit_on_bad_arguments, one_line_errors
-from data.cache import sha256_file
-from data.frames import local_to_global
+from common.entry import program
+from common.errors import SettingError, UsageError
+from common.settings import PathsConfig, build, check_settings, setting, typed
+from data.cache.format import sha256_file
+from data.config import DataConfig
+from data.devkit import SPLITS
 
 MEMBER_FILE = "member.yaml"
 
 
-class EpochSeed(Callback):
-    """Reseed every RNG at the start of each epoch from (seed, epoch).
+# -- the config schema (configs/train.yaml and its groups) --------------------------------
+@dataclass
+class VariantConfig:
+    """configs/variant/*.yaml: how a member is trained and sampled."""
 
-    Shuffling, flips and dropout then depend only on the epoch, so a run
-    resumed from last.ckpt reproduces the uninterrupted one exactly on CPU.
-    """
-
-    def __init__(self, seed: int) -> None:
-        self.seed = seed
-
-    def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        L.seed_everything(self.seed * 100_003 + trainer.current_epoch, workers=True, verbose=False)
+    name: str = MISSING
+    dropout: float = setting(0.0, ge=0, lt=1)
+    passes: int = setting(1, ge=1)  # MC-dropout passes at prediction
 
 
-class Throughput(Callback):
-    """Training samples per second, measured over the fitted epochs."""
+@dataclass
+class TrainerConfig:
+    """configs/trainer/*.yaml: Lightning Trainer arguments (max_epochs is the model's)."""
 
-    def __init__(self) -> None:
-        self.samples = 0
-        self.seconds = 0.0
-        self._start = 0.0
+    accelerator: str = "cpu"
+    devices: Any = 1  # a count, -1 (all), "auto" or a list of device ids
+    num_nodes: int = setting(1, ge=1)
+    strategy: str = "auto"
+    precision: str = "32-true"
+    deterministic: Any = True  # true, false or "warn"
+    gradient_clip_val: float | None = setting(1.0, ge=0)
+    log_every_n_steps: int = setting(10, ge=1)
+    enable_progress_bar: bool = True
 
-    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
-        self._start = time.perf_counter()
 
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        self.seconds += time.perf_counter() - self._start
-        self.samples += batch.size
+@dataclass
+class ModelConfig:
+    """What train.py needs of configs/model/*.yaml (a family may add its own keys)."""
 
-    @property
-    def samples_per_second(self) -> float | None:
-        return self.samples / self.seconds if self.seconds > 0 else None
+    name: str = MISSING
+    max_epochs: int = setting(MISSING, ge=1)
+    module: dict[str, Any] = MISSING
+
+
+@dataclass
+class ModuleConfig:
+    """The options every member family shares (``models.base.MemberModule``); None: absent."""
+
+    num_modes: int | None = setting(None, ge=1)
+    lr: float | None = setting(None, gt=0)
+    weight_decay: float | None = setting(None, ge=0)
+    hidden: int | None = setting(None, ge=1)
+
+
+@dataclass
+class TrainConfig:
+    """configs/train.yaml."""
+
+    seed: int = setting(
+        MISSING, ge=0, help="one seed makes one member, e.g. python train.py model=pgp seed=3"
+    )
+    data: DataConfig = MISSING
+    model: Any = MISSING  # checked as ModelConfig / ModuleConfig: families add their own keys
+    variant: VariantConfig = MISSING
+    trainer: TrainerConfig = MISSING
+    force: bool = False
+    threads: int | None = setting(1, ge=1)
+    predict_splits: list[str] = setting(["val", "train_val"], choices=SPLITS, each=True)
+    monitor: str = "val/minADE_5"
+    extra_callbacks: list[Any] = field(default_factory=list)
+    paths: PathsConfig = field(default_factory=PathsConfig)
+    member_dir: str = MISSING
+
+
+ConfigStore.instance().store(name="train_schema", node=TrainConfig)
 
 
 def git_commit() -> str:
@@ -114,71 +147,14 @@ def config_changes(member_dir: Path, cfg: DictConfig) -> list[str]:
 
 
 def check_config(cfg: DictConfig) -> None:
-    if OmegaConf.is_missing(cfg, "seed"):
-        raise UsageError(
-            "seed is required: one seed makes one member, e.g. python train.py model=pgp seed=3"
-        )
-    if not isinstance(cfg.seed, int) or cfg.seed < 0:
-        raise UsageError(f"seed must be a non-negative integer, got {cfg.seed!r}")
-    if cfg.variant.passes < 1:
-        raise UsageError(f"variant.passes must be >= 1, got {cfg.variant.passes}")
+    """Types and ranges of every setting (TrainConfig, ModelConfig, ModuleConfig), one line."""
+    check_settings(cfg, TrainConfig)
+    typed(cfg.model, ModelConfig, "model.")
+    typed(cfg.model.module, ModuleConfig, "model.module.")
     if cfg.variant.name == "deterministic" and cfg.variant.passes != 1:
-        raise UsageError(
+        raise SettingError(
             "a deterministic member predicts one pass: set variant=dropout for MC-dropout passes"
         )
-
-
-def build_trainer(
-    cfg: DictConfig, member_dir: Path, throughput: Throughput, model: L.LightningModule
-) -> tuple[L.Trainer, ModelCheckpoint]:
-    checkpoint = ModelCheckpoint(
-        dirpath=member_dir / "checkpoints",
-        filename="best",
-        monitor=cfg.monitor,
-        mode="min",
-        save_top_k=1,
-        enable_version_counter=False,
-        save_on_train_epoch_end=True,  # after validation: the epoch is complete when resumed
-    )
-    # Every epoch's end, for resuming. Not ModelCheckpoint(save_last=True): since Lightning
-    # 2.6 that writes last.ckpt only when the monitored metric improves, so a run killed
-    # after its best epoch would redo every later epoch.
-    latest = ModelCheckpoint(
-        dirpath=member_dir / "checkpoints",
-        filename="last",
-        monitor=None,
-        save_top_k=1,
-        enable_version_counter=False,
-        save_on_train_epoch_end=True,
-    )
-    callbacks = [checkpoint, latest, EpochSeed(cfg.seed), throughput]
-    callbacks += [hydra.utils.instantiate(extra) for extra in cfg.extra_callbacks]
-    trainer_args = OmegaConf.to_container(cfg.trainer, resolve=True)
-    if not model.automatic_optimization:  # e.g. the cv floor: nothing to clip
-        trainer_args.pop("gradient_clip_val", None)
-    trainer = L.Trainer(
-        **trainer_args,
-        max_epochs=cfg.model.max_epochs,
-        default_root_dir=str(member_dir),
-        logger=TensorBoardLogger(str(member_dir), name="tb", version="", default_hp_metric=False),
-        callbacks=callbacks,
-    )
-    return trainer, checkpoint
-
-
-@torch.no_grad()
-def predict_split(model, datamodule, split: str, passes: int, seed: int, device: torch.device):
-    """All proposals of one split in the split's order, in global coordinates."""
-    torch.manual_seed(seed)  # MC-dropout passes are reproducible too
-    model.eval().to(device)
-    tokens, trajs, probs = [], [], []
-    for batch in tqdm(datamodule.predict_dataloader(split), desc=f"proposals {split}", leave=False):
-        batch = batch.to(device)
-        traj, prob = model.predict_proposals(batch, passes=passes)  # [B,P,N,T,2], [B,P,N]
-        trajs.append(local_to_global(traj.double(), batch.pose.double()).float().cpu())
-        probs.append(prob.float().cpu())
-        tokens.extend(batch.tokens)
-    return tokens, torch.cat(trajs).numpy(), torch.cat(probs).numpy()
 
 
 def write_member_file(member_dir: Path, content: dict) -> None:
@@ -188,9 +164,8 @@ def write_member_file(member_dir: Path, content: dict) -> None:
 
 
 def train_member(cfg: DictConfig) -> Path:
-    from ensemble.proposals import save_proposals
-
     check_config(cfg)
+
     member_dir = Path(cfg.member_dir)
     splits = list(cfg.predict_splits)
     label = f"{cfg.model.name}/{cfg.variant.name}/seed={cfg.seed}"
@@ -207,19 +182,26 @@ def train_member(cfg: DictConfig) -> Path:
             f"train.py: member {label} is complete at {member_dir}; skipping (force=true retrains)"
         )
         return member_dir
-    if cfg.force and member_dir.exists():
-        shutil.rmtree(member_dir)
-    member_dir.mkdir(parents=True, exist_ok=True)
+    member_dir.mkdir(parents=True, exist_ok=True)  # an uncreatable folder fails before the work
+    # Lightning and torch load only now: a bad command or a complete member is answered fast.
+    import lightning as L
+    import torch
 
-    if cfg.get("threads"):
-        torch.set_num_threads(int(cfg.threads))
+    from ensemble.proposals import save_proposals
+    from training import Throughput, build_trainer, predict_split
+
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
-    datamodule = hydra.utils.instantiate(cfg.data)
+    datamodule = build(cfg.data, "data")
     datamodule.prepare_data()
-    model = hydra.utils.instantiate(cfg.model.module, dropout=cfg.variant.dropout)
+    model = build(cfg.model.module, "model.module", dropout=cfg.variant.dropout)
 
     throughput = Throughput()
     trainer, checkpoint = build_trainer(cfg, member_dir, throughput, model)
+    if cfg.force:  # only now that everything is built: a failed start keeps the old member
+        shutil.rmtree(member_dir)
+        member_dir.mkdir(parents=True)
     last = member_dir / "checkpoints" / "last.ckpt"
     resume = str(last) if last.exists() else None
     if resume:
@@ -258,8 +240,8 @@ def train_member(cfg: DictConfig) -> Path:
         meta = {
             "model": cfg.model.name,
             "variant": cfg.variant.name,
-            "seed": int(cfg.seed),
-            "passes": int(cfg.variant.passes),
+            "seed": cfg.seed,
+            "passes": cfg.variant.passes,
             "data_hash": datamodule.cache_hash,
             "checkpoint_sha256": checkpoint_sha,
             "split": split,
@@ -271,7 +253,7 @@ def train_member(cfg: DictConfig) -> Path:
     write_member_file(
         member_dir,
         {
-            "member": {"model": cfg.model.name, "variant": cfg.variant.name, "seed": int(cfg.seed)},
+            "member": {"model": cfg.model.name, "variant": cfg.variant.name, "seed": cfg.seed},
             "git_commit": git_commit(),
             "data_hash": datamodule.cache_hash,
             "checkpoint_sha256": checkpoint_sha,
@@ -289,12 +271,7 @@ def train_member(cfg: DictConfig) -> Path:
     return member_dir
 
 
-@hydra.main(config_path="configs", config_name="train", version_base="1.3")
-def main(cfg: DictConfig) -> None:
-    with one_line_errors("train.py"):
-        train_member(cfg)
-
+main = program("train.py", config_name="train")(train_member)
 
 if __name__ == "__main__":
-    exit_on_bad_arguments("train.py", Path(__file__).parent / "configs")
     main()
