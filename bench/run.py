@@ -188,14 +188,16 @@ def render(results: dict) -> str:
     ]
     lines += ["", f"Peak RSS of the step: {t['_process']['peak_rss_mib']:.0f} MiB.", ""]
     s = results["samplers"]
-    cfg, summary = s["config"], s["summary"]
+    cfg, summary, one = s["config"], s["summary"], s["numba_one_off"]
     lines += [
         "## Samplers at nuScenes val scale",
         "",
         f"{cfg['agents']} agents x {cfg['proposals']} proposals, k = {cfg['k']}, T = {cfg['T']}, "
-        f"{cfg['torch_threads']} torch thread(s), median of {cfg['repeats']} repeat(s). "
-        "Risk is the expected minADE_k under the pooled distribution q. The per-agent loop is "
-        f"timed on {cfg['loop_agents']} agents and scaled to all.",
+        f"{cfg['torch_threads']} torch thread(s), median of {cfg['repeats']} repeat(s), each "
+        f"sampler with the settings Table I uses ({cfg['settings']}). Risk is the expected "
+        "minADE_k under the pooled distribution q. `mbrm` is our default solver, `mbrm_paper` "
+        "the paper's Algorithm 1, both on numba (backend=auto on CPU) and on torch. The "
+        f"per-agent loop is timed on {cfg['loop_agents']} agents and scaled to all.",
         "",
         "| method | CPU s | wall s | mean risk |",
         "|---|---:|---:|---:|",
@@ -204,25 +206,31 @@ def render(results: dict) -> str:
         f"| {r['method']} | {r['cpu_seconds']:.2f} | {r['wall_seconds']:.2f} | {r['mean_risk']:.4f} |"
         for r in s["rows"]
     ]
+    for key, what in (("cold", "empty cache (compile)"), ("cached", "new process, cached")):
+        r = one[key]
+        lines.append(
+            f"| numba first call, {what}: default / paper mode, 64 agents | "
+            f"{r['default_cpu']:.2f} / {r['paper_cpu']:.2f} | "
+            f"{r['default_wall']:.2f} / {r['paper_wall']:.2f} | |"
+        )
     lines += [
         "",
-        f"- per-agent loop / batched paper mode: {summary['loop_over_batched_paper']:.1f}x CPU "
-        f"({summary['loop_over_batched_paper_wall']:.1f}x wall); target >= 50x",
-        f"  (with the kernel's one-off build: {summary['loop_over_batched_paper_with_build']:.1f}x; "
-        f"eager torch paper mode: {summary['loop_over_batched_paper_eager']:.1f}x)",
-        f"- batched paper mode / default mode: {summary['paper_over_default']:.1f}x CPU "
-        f"({summary['paper_over_default_wall']:.1f}x wall); target >= 10x "
-        f"(with the default kernel's one-off build: {summary['paper_over_default_with_build']:.1f}x;"
-        f" over eager torch default mode: {summary['paper_over_default_eager']:.1f}x;"
-        f" eager torch paper / eager torch default: "
-        f"{summary['paper_eager_over_default_eager']:.1f}x)",
-        f"- default mode's kernel over its eager torch path: "
-        f"{summary['default_eager_over_default']:.1f}x CPU at a risk difference of "
-        f"{summary['default_eager_risk_minus_default_risk']:+.1e}; kernel builds: paper "
-        f"{s['kernel_build']['wall_seconds']:.2f} s, default "
-        f"{s['default_kernel_build']['wall_seconds']:.2f} s wall (once per process)",
-        f"- default risk - paper risk: {summary['default_risk_minus_paper_risk']:+.4f} "
-        f"(default <= paper on {100 * summary['fraction_agents_default_le_paper']:.1f}% of agents)",
+        f"- default MBRM, numba over torch: {summary['default_torch_over_numba']:.1f}x CPU "
+        f"at a risk difference of {summary['default_torch_minus_numba_risk']:+.1e}; target >= 8x, "
+        "|difference| <= 1e-4",
+        f"- Algorithm 1, numba over torch: {summary['paper_torch_over_numba']:.1f}x CPU "
+        f"(risk difference {summary['paper_torch_minus_numba_risk']:+.1e}); target >= 4x",
+        f"- Algorithm 1 / default MBRM: {summary['paper_over_default_numba']:.1f}x on numba, "
+        f"{summary['paper_over_default_torch']:.1f}x on torch; target >= 10x on each",
+        f"- per-agent autograd loop / batched Algorithm 1 (numba): "
+        f"{summary['loop_over_paper_numba']:.0f}x; target >= 50x",
+        f"- numba's one-off costs, first call of a process (default / paper mode): "
+        f"{one['cold']['default_wall']:.1f} / {one['cold']['paper_wall']:.1f} s wall with an "
+        f"empty cache (compile), {one['cached']['default_wall']:.2f} / "
+        f"{one['cached']['paper_wall']:.2f} s from the cache",
+        f"- default risk - Algorithm 1 risk: {summary['default_risk_minus_paper_risk']:+.4f} "
+        f"(default <= Algorithm 1 on {100 * summary['fraction_agents_default_le_paper']:.1f}% "
+        "of agents)",
         f"- peak RSS of the step: {s['_process']['peak_rss_mib']:.0f} MiB",
         "",
         "## evaluate.py, Table I on 4x_mixed (demo world, 812 val agents)",

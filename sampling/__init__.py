@@ -1,9 +1,7 @@
 """Samplers: pick k trajectories (and probabilities) from the pooled proposals q(y).
 
-from sampling import get_sampler, expected_risk
-sampler = get_sampler("mbrm")                  # or uniform, categorical, topk, kmeans,
-sel = sampler(traj, weight, k=10)              #    nms_kmeans, oracle; mode="paper"
-risk = expected_risk(sel.traj, traj, weight)   # E_q[minADE_k] per agent
+`get_sampler(name, **options)(traj [A,S,T,2], weight [A,S], k)` -> `Selection`;
+`expected_risk(selection, traj, weight)` -> E_q[minADE_k] per agent. See README.md.
 """
 
 from sampling.registry import SAMPLERS, Sampler, get_sampler

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from sampling.cells import finalise, gather_traj
+from sampling.cells import finalise
+from sampling.risk import gather_traj
 from sampling.validation import check_inputs
 
 

@@ -1,9 +1,8 @@
 """Probabilities of a selection: the q-mass of each selected trajectory's cell.
 
 A proposal belongs to the cell of the selected trajectory nearest to it under the
-sampler's distance (ADE unless the sampler says otherwise); ties go to the earlier
-selected trajectory (torch.argmin returns the first minimum), so the result is
-deterministic.
+sampler's distance (ADE unless the sampler says otherwise); ties go to the earlier selected
+trajectory.
 """
 
 from __future__ import annotations
@@ -16,12 +15,6 @@ from sampling.risk import agent_chunks, pairwise_ade
 from sampling.types import Selection
 
 Distance = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # ([A,S,T,2], [A,k,T,2]) -> [A,S,k]
-
-
-def gather_traj(traj: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """traj [A,S,T,2] at proposal indices [A,k] -> [A,k,T,2]."""
-    rows = torch.arange(traj.shape[0], device=traj.device)[:, None]
-    return traj[rows, index]
 
 
 def cell_masses(
@@ -49,13 +42,10 @@ def finalise(
     keep_order: bool = False,
     masses: torch.Tensor | None = None,
 ) -> Selection:
-    """Build the Selection: probabilities are cell masses [A,k], sorted descending (computed
-    here unless the solver already has them: `masses`).
-
-    keep_order=False: trajectories are reordered to follow their masses.
-    keep_order=True (ordered selections): the optimised order is kept and the sorted
-    masses are handed out along it, so that ranking by prob reproduces that order.
-    """
+    """The Selection: probabilities are the cell masses [A,k] (computed here unless given),
+    sorted descending. keep_order=False reorders the trajectories with their masses;
+    keep_order=True (ordered selections) keeps the order and hands the sorted masses out
+    along it."""
     if masses is None:
         masses = cell_masses(selected, traj, weight, distance)
     prob, order = masses.sort(dim=-1, descending=True, stable=True)

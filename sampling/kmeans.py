@@ -1,7 +1,7 @@
 """KMeans and NMS+KMeans baselines (paper Sec. IV-C, (iv) and (v)), batched over agents.
 
-k-means runs in trajectory space (each proposal flattened to a T*2 vector, squared
-Euclidean distance, (weighted) means as centres); the returned trajectories are the
+k-means runs in trajectory space: each proposal flattened to a T*2 vector, Euclidean
+distances (torch.cdist), (weighted) means as centres. The returned trajectories are the
 proposals nearest each final centre, distinct per agent.
 """
 
@@ -10,8 +10,8 @@ from __future__ import annotations
 import torch
 
 from sampling.baselines import cpu_generator
-from sampling.cells import finalise, gather_traj
-from sampling.risk import norm2
+from sampling.cells import finalise
+from sampling.risk import gather_traj, norm2
 from sampling.validation import check_inputs
 
 
@@ -20,16 +20,6 @@ def sample_index(p: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     cdf = p.cumsum(-1)
     u = torch.rand((p.shape[0], 1), generator=generator, dtype=torch.float64).to(p.device, p.dtype)
     return torch.searchsorted(cdf, u * cdf[:, -1:], right=True).clamp(max=p.shape[1] - 1)[:, 0]
-
-
-def squared_distances(x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """||x_s - c_j||^2 for x [A,S,D], c [A,k,D] -> [A,S,k] (expanded form, clamped at 0)."""
-    d = (
-        (x * x).sum(-1)[:, :, None]
-        + (c * c).sum(-1)[:, None, :]
-        - 2 * torch.bmm(x, c.transpose(1, 2))
-    )
-    return d.clamp_min(0)
 
 
 def kmeans_pp_init(
@@ -43,7 +33,7 @@ def kmeans_pp_init(
     centres = [x[rows, first]]
     taken = torch.zeros_like(valid)
     taken[rows, first] = True
-    nearest = ((x - centres[0][:, None]) ** 2).sum(-1)
+    nearest = torch.cdist(x, centres[0][:, None]).squeeze(-1).square()
     for _ in range(1, k):
         p = mass * nearest * (~taken)
         # All remaining mass sits on chosen centres: fall back to any untaken valid proposal.
@@ -51,7 +41,7 @@ def kmeans_pp_init(
         idx = sample_index(p, generator)
         taken[rows, idx] = True
         centres.append(x[rows, idx])
-        nearest = torch.minimum(nearest, ((x - centres[-1][:, None]) ** 2).sum(-1))
+        nearest = torch.minimum(nearest, torch.cdist(x, centres[-1][:, None]).squeeze(-1).square())
     return torch.stack(centres, 1)
 
 
@@ -65,7 +55,7 @@ def lloyd_kmeans(
     """Weighted Lloyd iterations until no agent's centres move more than tol (or max_iter)."""
     k = centres.shape[1]
     for _ in range(max_iter):
-        assign = squared_distances(x, centres).argmin(-1)
+        assign = torch.cdist(x, centres).argmin(-1)
         onehot = torch.nn.functional.one_hot(assign, k).to(x.dtype) * mass[:, :, None]  # [A,S,k]
         total = onehot.sum(1)  # [A,k]
         means = torch.bmm(onehot.transpose(1, 2), x) / total.clamp_min(1e-30)[:, :, None]
@@ -83,7 +73,7 @@ def nearest_distinct_proposals(
     """For each centre in turn, the nearest valid proposal not already taken: indices [A,k]."""
     a, k = x.shape[0], centres.shape[1]
     rows = torch.arange(a, device=x.device)
-    d = squared_distances(x, centres)
+    d = torch.cdist(x, centres)
     free = valid.clone()
     picks = []
     for j in range(k):

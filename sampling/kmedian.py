@@ -1,46 +1,176 @@
-"""The default MBRM solver: the minADE_k risk as a weighted k-median problem.
+"""The default MBRM solver (`mode="default"`): the ADE risk as a weighted k-median problem.
 
-    R(C) = sum_s w_s min_j ADE(y_s, c_j),  ADE(y, c) = mean_t ||y_t - c_t||
+`KMedian(restarts, max_iter, tol, weiszfeld_iters, greedy_time_stride, nms_threshold,
+polish_steps, polish_lr).solve(traj, weight, k, risk, levels, seed, backend)` -> Solution.
 
-For a fixed assignment of proposals to centres the risk separates per centre and per
-time step, so the best centre is a per-timestep weighted geometric median of the
-proposals assigned to it. Lloyd-style alternation (assign each proposal to its
-nearest centre by ADE; move each centre by Weiszfeld iterations) therefore never
-increases the risk, and it stops per agent once the relative improvement is below a
-tolerance. Ordered selections (prefix levels L_i with weights omega_i) fit the same
-scheme: a proposal is assigned once per level (nearest among the first L_i centres),
-and a centre's geometric-median weights add up over the levels it takes part in.
+Starts: 1 greedy facility location on the pairwise ADE over every greedy_time_stride-th
+step, 2 NMS picks (nms_threshold m), 3 weighted farthest point, more: seeded random
+farthest-point draws. Each start is refined by Lloyd rounds (exact nearest centre per
+level; one or more Weiszfeld steps per centre and time step, Vardi-Zhang at coincident
+points; an unused centre jumps onto the costliest proposal) until an agent's relative
+improvement is <= tol or max_iter rounds, keeping the best iterate; per agent the best
+start wins (ties: the earlier). Risks other than plain ADE: both ends are scored under
+the true risk, then `polish_steps` Adam steps (lr polish_lr, Algorithm 1's refine) on it.
+backend="numba" runs plain ADE with up to 3 starts, one Weiszfeld step per round and no
+polish in kmedian_kernels (the cell masses come with it); anything else runs in torch.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-from sampling.adam import NearestCentre, scatter_centres
-from sampling.cells import gather_traj
+from sampling import kmedian_kernels
+from sampling.algorithm1 import refine
+from sampling.baselines import cpu_generator
 from sampling.kmeans import nms_indices, sample_index
-from sampling.risk import Risk, agent_chunks, norm2, pairwise_ade
-
-Levels = tuple[tuple[int, float], ...]
-GREEDY_CHUNK_ELEMENTS = 1 << 20
-COINCIDENT = (
-    1e-6  # metres: a centre this close to a proposal sits on it (Weiszfeld's singular case)
+from sampling.risk import (
+    BOUND_SLACK,
+    Levels,
+    NearestCentre,
+    Risk,
+    agent_chunks,
+    gather_traj,
+    norm2,
+    pairwise_ade,
+    scatter_centres,
 )
+from sampling.types import SamplingError, Solution
+
+STARTS = ("greedy", "nms", "farthest")  # then "random"
+KERNEL_STARTS = len(STARTS)
+SOLVER_CHUNK_ELEMENTS = 1 << 21  # ~145 agents: Lloyd's passes stay near the L2 cache
+GREEDY_CHUNK_ELEMENTS = 1 << 20
+COINCIDENT = 1e-6  # metres: a centre this close to a proposal sits on it
+MAX_KERNEL_LEVELS = 16
 
 
-# ---------------------------------------------------------------- initialisations
+@dataclass
+class KMedian:
+    restarts: int = 1
+    max_iter: int = 100
+    tol: float = 2e-2
+    weiszfeld_iters: int = 1
+    greedy_time_stride: int = 12
+    nms_threshold: float = 2.0
+    polish_steps: int | None = None  # None: 0 for the ADE risk, 64 otherwise
+    polish_lr: float = 0.02
+
+    def __post_init__(self):
+        for name in ("restarts", "max_iter", "weiszfeld_iters", "greedy_time_stride"):
+            if int(getattr(self, name)) < (0 if name == "max_iter" else 1):
+                raise SamplingError(
+                    f"mbrm {name} must be >= {0 if name == 'max_iter' else 1}, "
+                    f"got {getattr(self, name)}"
+                )
+        if self.tol < 0 or self.polish_lr <= 0:
+            raise SamplingError(
+                f"mbrm needs tol >= 0 and polish_lr > 0, got tol={self.tol}, "
+                f"polish_lr={self.polish_lr}"
+            )
+
+    def solve(self, traj, weight, k: int, risk: Risk, levels: Levels, seed: int, backend: str):
+        polish = (0 if risk.is_ade else 64) if self.polish_steps is None else self.polish_steps
+        if backend == "numba" and polish == 0 and self._kernel_applies(traj, risk, levels):
+            return self._solve_numba(traj, weight, k, levels)
+        per_agent = traj.shape[1] * k * traj.shape[2]
+        parts = [
+            self._solve_torch(traj[sl], weight[sl], k, risk, levels, seed + sl.start)
+            for sl in agent_chunks(traj.shape[0], per_agent, SOLVER_CHUNK_ELEMENTS)
+        ]
+        centres, value, init_risk = (torch.cat(p) for p in zip(*parts, strict=True))
+        if polish > 0:
+            centres, value = refine(
+                traj, weight, centres, risk, levels, polish, self.polish_lr, True, backend
+            )
+        return Solution(centres, value, init_risk)
+
+    def _kernel_applies(self, traj, risk: Risk, levels: Levels) -> bool:
+        return (
+            risk.is_ade
+            and self.restarts <= KERNEL_STARTS
+            and self.weiszfeld_iters == 1
+            and traj.device.type == "cpu"
+            and traj.dtype in (torch.float32, torch.float64)
+            and len([1 for _, omega in levels if omega]) <= MAX_KERNEL_LEVELS
+            and self.greedy_time_stride <= traj.shape[2]
+        )
+
+    def _solve_numba(self, traj, weight, k, levels) -> Solution:
+        """One kernel call per start (the greedy one runs inside the kernel); per agent the
+        best start is kept, ties to the earlier."""
+        best = None
+        for name in STARTS[: self.restarts]:
+            start = None if name == "greedy" else self._start(name, traj, weight, k, None)
+            centres, value, init_risk, masses, _ = kmedian_kernels.kmedian_ade(
+                traj, weight, k, levels, start, self.greedy_time_stride, self.max_iter,
+                self.tol, BOUND_SLACK,
+            )  # fmt: skip
+            if best is None:
+                best = Solution(centres, value, init_risk, masses)
+                continue
+            better = value < best.risk
+            best = Solution(
+                torch.where(better[:, None, None, None], centres, best.centres),
+                torch.minimum(best.risk, value),
+                torch.minimum(best.init_risk, init_risk),
+                None if masses is None else torch.where(better[:, None], masses, best.masses),
+            )
+        return best
+
+    def _start(self, name, traj, weight, k, generator) -> torch.Tensor:
+        """Start centres [A,k,T,2] (chunked over agents)."""
+        per_agent = traj.shape[1] * k * traj.shape[2]
+        index = torch.cat(
+            [
+                start_indices(
+                    name,
+                    traj[sl],
+                    weight[sl],
+                    k,
+                    self.nms_threshold,
+                    generator,
+                    self.greedy_time_stride,
+                )  # fmt: skip
+                for sl in agent_chunks(traj.shape[0], per_agent, SOLVER_CHUNK_ELEMENTS)
+            ]
+        )
+        return gather_traj(traj, index)
+
+    def _solve_torch(self, traj, weight, k, risk, levels, seed):
+        generator = cpu_generator(seed)  # random restarts only
+        names = [STARTS[i] if i < len(STARTS) else "random" for i in range(self.restarts)]
+        best_c = best_r = init_r = None
+        for name in names:
+            start = self._start(name, traj, weight, k, generator)
+            centres, value, start_risk = lloyd_weiszfeld(
+                traj, weight, start, levels, self.max_iter, self.tol, self.weiszfeld_iters
+            )
+            if not risk.is_ade:  # the k-median solves ADE: score both ends under the risk
+                start_risk = risk.value(traj, weight, start, levels)
+                value = risk.value(traj, weight, centres, levels)
+                centres = torch.where((start_risk < value)[:, None, None, None], start, centres)
+                value = torch.minimum(start_risk, value)
+            if best_r is None:
+                best_c, best_r, init_r = centres, value, start_risk
+                continue
+            better = value < best_r
+            best_c = torch.where(better[:, None, None, None], centres, best_c)
+            best_r = torch.minimum(best_r, value)
+            init_r = torch.minimum(init_r, start_risk)
+        return best_c, best_r, init_r
+
+
+# ---------------------------------------------------------------- starts
 
 
 def greedy_facility_location(
     traj: torch.Tensor, weight: torch.Tensor, k: int, time_stride: int = 12
 ) -> torch.Tensor:
-    """Greedy k-median over the proposals as candidate centres: each step adds the proposal
-    that lowers sum_s w_s min_j ADE(y_s, c_j) most. Nested by construction (the first pick
-    is the best single proposal). Returns indices [A,k].
-
-    The S x S ADE table is the cost here, so it is computed on every `time_stride`-th
-    step (ending at the last one): an approximation for the initialisation only; the
-    Lloyd refinement that follows uses the exact ADE."""
+    """Greedy k-median over the proposals as candidates, on the pairwise ADE over every
+    time_stride-th step (ending at the last): each pick lowers sum_s w_s min_j d_sj the
+    most (ties to the lower index). Nested. Indices [A,k]."""
     steps = traj[:, :, time_stride - 1 :: time_stride] if time_stride > 1 else traj
     s = traj.shape[1]
     picks = []
@@ -59,8 +189,7 @@ def greedy_facility_location(
             cost = torch.bmm(w[:, None, :], capped if pick else d)[:, 0]
             j = cost.masked_fill_(~open_, float("inf")).argmin(-1)
             open_[rows, j] = False
-            # d is symmetric, so the picked column is a contiguous row.
-            nearest = torch.minimum(nearest, d[rows, j])
+            nearest = torch.minimum(nearest, d[rows, j])  # d is symmetric: a contiguous row
             chunk.append(j)
         picks.append(torch.stack(chunk, 1))
     return torch.cat(picks)
@@ -69,9 +198,8 @@ def greedy_facility_location(
 def weighted_farthest(
     traj: torch.Tensor, weight: torch.Tensor, k: int, generator: torch.Generator | None = None
 ) -> torch.Tensor:
-    """k-means++-style seeding for k-median: the first pick is the most probable proposal,
-    each next maximises (or, with a generator, is drawn proportionally to) w_s * ADE to the
-    picks so far. Indices [A,k]."""
+    """The most probable proposal, then each next maximising (or, with a generator, drawn
+    proportionally to) w_s * ADE to the picks so far. Indices [A,k]."""
     rows = torch.arange(traj.shape[0], device=traj.device)
     free = weight > 0
     idx = weight.argmax(-1)
@@ -87,39 +215,29 @@ def weighted_farthest(
             idx = sample_index(score, generator)
         free[rows, idx] = False
         picks.append(idx)
-        ade = norm2(traj - traj[rows, idx][:, None]).mean(-1)
-        nearest = torch.minimum(nearest, ade)
+        nearest = torch.minimum(nearest, norm2(traj - traj[rows, idx][:, None]).mean(-1))
     return torch.stack(picks, 1)
 
 
-def initial_indices(
-    name: str, traj, weight, k, nms_threshold: float, generator, time_stride: int = 12
-) -> torch.Tensor:
+def start_indices(name, traj, weight, k, nms_threshold, generator, time_stride=12):
     if name == "greedy":
         return greedy_facility_location(traj, weight, k, time_stride)
     if name == "nms":
         return nms_indices(traj, weight, k, nms_threshold)
     if name == "farthest":
         return weighted_farthest(traj, weight, k)
-    if name == "random":
-        return weighted_farthest(traj, weight, k, generator)
-    raise ValueError(f"unknown initialisation {name!r}")
+    return weighted_farthest(traj, weight, k, generator)
 
 
-# ---------------------------------------------------------------- Lloyd + Weiszfeld
+# ---------------------------------------------------------------- Lloyd + Weiszfeld (torch)
 
 
 def weiszfeld_step(
     y: torch.Tensor, centres: torch.Tensor, contributions: list[tuple[torch.Tensor, torch.Tensor]]
 ) -> torch.Tensor:
-    """One Weiszfeld step per centre and time step, with the Vardi-Zhang rule for a centre
-    that coincides with a proposal (it moves only if the pull of the others beats the
-    weight sitting on it), so a step never increases the per-centre objective.
-
-    y [A,S,T,2]; centres [A,k,T,2]; contributions: (assignment [A,S], weight [A,S]) pairs.
-    Per-centre sums are one flat index_add over the assignment (faster than a one-hot matmul
-    or scatter_add on CPU).
-    """
+    """One Weiszfeld step per centre and time step (Vardi-Zhang rule at a coincident
+    proposal: never increases the per-centre objective). contributions: (assignment [A,S],
+    weight [A,S]) pairs, one per level."""
     a, s, t, _ = y.shape
     k = centres.shape[1]
     sums = None
@@ -141,8 +259,8 @@ def weiszfeld_step(
 
 
 def _relocate_empty(y, w, cost, centres, contributions) -> torch.Tensor:
-    """A centre that no proposal uses (at any level) jumps onto the proposal that costs the
-    most (cost [A,S] = w_s * its loss); that proposal's loss becomes 0, so the risk drops."""
+    """A centre no proposal uses (at any level) jumps onto the costliest proposal (cost [A,S]
+    = w_s * its loss), whose loss then becomes 0."""
     k = centres.shape[1]
     mass = torch.zeros(y.shape[0], k, dtype=y.dtype, device=y.device)
     for assign, wc in contributions:
@@ -171,12 +289,8 @@ def lloyd_weiszfeld(
     tol: float = 1e-4,
     weiszfeld_iters: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Alternate assignment and geometric-median (Weiszfeld) updates until each agent's
-    relative risk improvement is below tol (at most max_iter rounds). Returns (best centres
-    [A,k,T,2], their risk [A], the initial risk [A]); best is never worse than the start.
-
-    Assignments are exact and kept with triangle-inequality bounds (NearestCentre), so a
-    round costs little more than one Weiszfeld step once few proposals change cells."""
+    """Lloyd rounds on the ADE risk from centres [A,k,T,2]: (best centres, their risk [A],
+    the start's risk [A]). Converged agents leave the active set."""
     ade = Risk.parse("ade")
     parts = [
         (omega, NearestCentre(ade, "ade", size, traj, centres)) for size, omega in levels if omega
@@ -204,16 +318,10 @@ def lloyd_weiszfeld(
         if it == max_iter or not going.any():
             break
         if not going.all():
-            active, y, w, c, r, cost = (
-                active[going],
-                y[going],
-                w[going],
-                c[going],
-                r[going],
-                cost[going],
-            )
+            keep = going.nonzero()[:, 0]
+            active, y, w, c, r, cost = (x[keep] for x in (active, y, w, c, r, cost))
             for _, part in parts:
-                part.keep(going.nonzero()[:, 0])
+                part.keep(keep)
         prev = r
         contributions = [(part.assign, omega * w) for omega, part in parts]
         before = c

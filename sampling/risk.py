@@ -1,17 +1,19 @@
-"""Risks: the loss between a proposal y_s and a selected trajectory c_j, and their expectation.
+"""The MBRM risk, its value and its gradient: the one definition every solver uses.
 
-A risk is a weighted sum of terms, each the expected min over the selection:
+    R(C) = sum_i omega_i sum_r coef_r sum_s w_s min_{j < L_i} L_r(y_s, c_j)
 
-    R(C) = sum_r coef_r * sum_s w_s * min_j L_r(y_s, c_j)
+over proposals y [A,S,T,2] with weights w [A,S], a selection C [A,k,T,2], prefix levels
+((L_i, omega_i), ...) (the plain problem is ((k, 1.0),)) and terms L_r: "ade" (mean_t
+||y_t - c_t||), "fde" (||y_T - c_T||), "miss" (sigmoid((max_t ||y_t - c_t|| - 2 m) / tau)).
 
-with L_r one of
-- ``ade``:  mean over t of ||y_t - c_t||  (the paper's minADE_k risk, Eq. 3),
-- ``fde``:  ||y_T - c_T||,
-- ``miss``: sigmoid((max_t ||y_t - c_t|| - threshold) / tau), a smooth miss rate
-  (threshold 2 m as in nuScenes MR_k).
-
-Ordered selections add levels: prefix sizes L_i with weights omega_i, and the risk is
-sum_i omega_i R(first L_i of C).
+- `Risk.parse(spec, tau)`: "ade" or {"ade": 1.0, "miss": 0.5} -> Risk (SamplingError if bad).
+- `Risk.value(traj, weight, centres, levels)` -> [A]; `expected_risk` is the public form.
+- `Risk.cell_distance(y, c)` -> [A,S,k]: the coefficient-weighted sum of the terms, the
+  distance that defines each selected trajectory's cell.
+- `Objective(risk, y, w, levels, c)`: value and gradient of R at c, with each proposal's
+  nearest centre kept exact across small moves (`moved`); Algorithm 1's step.
+- `NearestCentre`: that exact assignment for one term at one level (Hamerly bounds for
+  metric terms, BOUND_SLACK metres of slack for float rounding).
 """
 
 from __future__ import annotations
@@ -24,10 +26,12 @@ import torch
 from sampling.types import SamplingError
 
 RISK_TERMS = ("ade", "fde", "miss")
-# Elements of one [chunk, S, k, T] intermediate: bounds memory and keeps it cache-sized
-# (2 MiB in float32: each elementwise pass then runs from the core's L2 cache, about 3x
-# faster on CPU than passes over L3-sized tensors).
+METRIC_TERMS = ("ade", "fde")  # distances in c: the triangle inequality bounds their change
+BOUND_SLACK = 1e-5
+# Elements of one [chunk, S, k, T] intermediate (2 MiB in float32: cache-sized passes).
 CHUNK_ELEMENTS = 1 << 19
+
+Levels = tuple[tuple[int, float], ...]
 
 
 def agent_chunks(
@@ -36,6 +40,72 @@ def agent_chunks(
     step = max(1, budget // max(1, elements_per_agent))
     for start in range(0, num_agents, step):
         yield slice(start, min(num_agents, start + step))
+
+
+def gather_traj(traj: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """traj [A,S,T,2] at proposal indices [A,k] -> [A,k,T,2]."""
+    rows = torch.arange(traj.shape[0], device=traj.device)[:, None]
+    return traj[rows, index]
+
+
+def time_mean(steps: torch.Tensor) -> torch.Tensor:
+    """Mean over the last (time) dimension, as a matrix-vector product (faster on CPU)."""
+    return steps @ steps.new_full((steps.shape[-1],), 1.0 / steps.shape[-1])
+
+
+def norm2(v: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm over a last dimension of size 2."""
+    if torch.is_grad_enabled() and v.requires_grad:
+        return torch.hypot(v[..., 0], v[..., 1])
+    out = v[..., 0] * v[..., 0]
+    return out.addcmul_(v[..., 1], v[..., 1]).sqrt_()
+
+
+def pairwise_step_distances(y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """||y_s,t - c_j,t|| for all s, j, t: y [A,S,T,2], c [A,k,T,2] -> [A,S,k,T]."""
+    dx = y[:, :, None, :, 0] - c[:, None, :, :, 0]
+    dy = y[:, :, None, :, 1] - c[:, None, :, :, 1]
+    if torch.is_grad_enabled() and (y.requires_grad or c.requires_grad):
+        return torch.hypot(dx, dy)
+    dx.mul_(dx).addcmul_(dy, dy)  # in place: memory traffic dominates here
+    return dx.sqrt_()
+
+
+def pairwise_ade(y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """ADE between every proposal and every selected trajectory: [A,S,k]."""
+    return time_mean(pairwise_step_distances(y, c))
+
+
+def normalise_levels(levels: Mapping[int, float] | None, k: int) -> Levels:
+    """Prefix levels for a k-selection, ascending; the plain problem is ((k, 1.0),)."""
+    if not levels:
+        return ((k, 1.0),)
+    out: dict[int, float] = {}
+    for size, omega in levels.items():
+        size = int(size)
+        if size < 1 or float(omega) < 0:
+            raise SamplingError(
+                f"ordered levels need sizes >= 1 and weights >= 0, got {size}: {omega}"
+            )
+        out[min(size, k)] = out.get(min(size, k), 0.0) + float(omega)
+    out.setdefault(k, 0.0)
+    if all(v == 0 for v in out.values()):
+        raise SamplingError("ordered level weights are all zero")
+    return tuple(sorted(out.items()))
+
+
+def flat_assignment(assign: torch.Tensor, k: int) -> torch.Tensor:
+    """Assignment [A,S] as row indices [A*S] into centres viewed as [A*k, ...]."""
+    offset = torch.arange(0, assign.shape[0] * k, k, device=assign.device)[:, None]
+    return (assign + offset).view(-1)
+
+
+def scatter_centres(pair: torch.Tensor, assign: torch.Tensor, k: int) -> torch.Tensor:
+    """Sum per-proposal tensors [A,S,...] into their assigned centres: [A,k,...]."""
+    a, s = assign.shape
+    out = pair.new_zeros(a * k, pair[0, 0].numel())
+    out.index_add_(0, flat_assignment(assign, k), pair.reshape(a * s, -1))
+    return out.view(a, k, *pair.shape[2:])
 
 
 @dataclass(frozen=True)
@@ -68,14 +138,13 @@ class Risk:
 
     @property
     def is_ade(self) -> bool:
+        """The paper's risk (one ADE term): what the numba kernels and Lloyd solve."""
         return len(self.terms) == 1 and self.terms[0][0] == "ade"
 
-    @property
-    def needs_steps(self) -> bool:
-        return any(name in ("ade", "miss") for name, _ in self.terms)
+    # ------------------------------------------------------------ losses of pairs
 
     def _from_steps(self, name: str, steps: torch.Tensor) -> torch.Tensor:
-        """Loss from per-step distances [..., T]."""
+        """A term's loss from per-step distances [..., T]."""
         if name == "ade":
             return time_mean(steps)
         if name == "fde":
@@ -83,36 +152,37 @@ class Risk:
         return torch.sigmoid((steps.amax(-1) - self.miss_threshold) / self.tau)
 
     def term_loss(self, name: str, y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        """One term's loss between every proposal y [A,S,T,2] and centre c [A,k,T,2]: [A,S,k]."""
+        """One term between every proposal y [A,S,T,2] and centre c [A,k,T,2]: [A,S,k]."""
         if name == "fde":
             return norm2(y[:, :, None, -1] - c[:, None, :, -1])
         return self._from_steps(name, pairwise_step_distances(y, c))
 
     def pair_losses(self, y: torch.Tensor, c: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Every term's loss between proposals y [A,S,T,2] and selection c [A,k,T,2]: [A,S,k]."""
-        out: dict[str, torch.Tensor] = {}
-        steps = pairwise_step_distances(y, c) if self.needs_steps else None
-        for name, _ in self.terms:
-            if name == "fde" and steps is None:
-                out[name] = norm2(y[:, :, None, -1] - c[:, None, :, -1])
-            else:
-                out[name] = self._from_steps(name, steps)
-        return out
+        """Every term between proposals y [A,S,T,2] and selection c [A,k,T,2]: [A,S,k]."""
+        steps = None
+        if any(name != "fde" for name, _ in self.terms):
+            steps = pairwise_step_distances(y, c)
+        return {
+            name: self.term_loss(name, y, c) if steps is None else self._from_steps(name, steps)
+            for name, _ in self.terms
+        }
+
+    def cell_distance(self, y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """The distance that defines cells [A,S,k]: the coefficient-weighted sum of terms."""
+        losses = self.pair_losses(y, c)
+        return sum(coef * losses[name] for name, coef in self.terms)
 
     def matched_loss(self, name: str, y: torch.Tensor, c_matched: torch.Tensor) -> torch.Tensor:
-        """One term's loss between y [A,S,T,2] and the trajectory matched to each, [A,S,T,2] -> [A,S]."""
+        """One term between y [A,S,T,2] and the trajectory matched to each [A,S,T,2]: [A,S]."""
         if name == "fde":
             return norm2(y[:, :, -1] - c_matched[:, :, -1])
         return self._from_steps(name, norm2(y - c_matched))
 
     def matched_loss_grad(
         self, name: str, y: torch.Tensor, c_matched: torch.Tensor, scale: torch.Tensor
-    ):
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """matched_loss [A,S] and the gradient of sum_s scale_s * loss_s with respect to
-        c_matched [A,S,T,2].
-
-        Written out by hand (it is the inner loop of Adam refinement); the gradient of a
-        distance at zero is taken as 0, a subgradient."""
+        c_matched [A,S,T,2]; the gradient of a distance at zero is taken as 0."""
         diff = c_matched - y
         if name == "fde":
             last = diff[:, :, -1]
@@ -132,74 +202,153 @@ class Risk:
         grad.scatter_(2, index, diff.gather(2, index) * factor[:, :, None, None])
         return loss, grad
 
-    def cell_distance(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
-        """The single distance that defines cells: the coefficient-weighted sum of the terms."""
-        return sum(coef * losses[name] for name, coef in self.terms)
+    def matched(self, name, y, c, assign, scale=None):
+        """One term's loss [A,S] of each proposal to its assigned centre (assign [A,S] into
+        c [A,k,T,2]) and, given scale [A,S], the gradient of sum_s scale_s loss_s with
+        respect to c (else None)."""
+        if name == "ade":
+            return _ade_matched(y, c, assign, scale)
+        matched = gather_traj(c, assign)
+        if scale is None:
+            return self.matched_loss(name, y, matched), None
+        loss, pair_grad = self.matched_loss_grad(name, y, matched, scale)
+        return loss, scatter_centres(pair_grad, assign, c.shape[1])
+
+    # ------------------------------------------------------------ the risk of a selection
+
+    def level_risk(self, losses: dict[str, torch.Tensor], weight, levels: Levels):
+        """sum_i omega_i sum_r coef_r sum_s w_s min_{j < L_i} L_r[s, j] -> [A]."""
+        total = torch.zeros(weight.shape[0], dtype=weight.dtype, device=weight.device)
+        for size, omega in levels:
+            if omega == 0:
+                continue
+            for name, coef in self.terms:
+                best = losses[name][:, :, :size].amin(-1)
+                total = total + (omega * coef) * (weight * best).sum(-1)
+        return total
+
+    def value(self, traj, weight, centres, levels: Levels) -> torch.Tensor:
+        """The risk [A] of centres [A,k,T,2] under (traj, weight), chunked over agents."""
+        out = []
+        per_agent = traj.shape[1] * centres.shape[1] * traj.shape[2]
+        with torch.no_grad():
+            for sl in agent_chunks(traj.shape[0], per_agent):
+                losses = self.pair_losses(traj[sl], centres[sl])
+                out.append(self.level_risk(losses, weight[sl], levels))
+        return torch.cat(out) if out else weight.new_zeros(0)
 
 
-def time_mean(steps: torch.Tensor) -> torch.Tensor:
-    """Mean over the last (time) dimension as a matrix-vector product: a reduction over a
-    short contiguous dimension is 2-3x slower on CPU than the same sum as a matmul."""
-    return steps @ steps.new_full((steps.shape[-1],), 1.0 / steps.shape[-1])
+def _ade_matched(y, c, assign, scale=None):
+    """ADE [A,S] of each proposal to its assigned centre and, given scale, the gradient with
+    respect to c: Algorithm 1's inner loop, written for few memory passes (one flat row
+    gather, in-place arithmetic, 1/d by rsqrt, one index_add per centre row)."""
+    a, s, t, _ = y.shape
+    k = c.shape[1]
+    flat = flat_assignment(assign, k)
+    diff = c.reshape(a * k, 2 * t).index_select(0, flat).view(a, s, t, 2).sub_(y)
+    sq = diff[..., 0] * diff[..., 0]
+    sq.addcmul_(diff[..., 1], diff[..., 1])  # [A,S,T]
+    if scale is None:
+        return time_mean(sq.sqrt_()), None
+    inv = sq.clamp_min_(1e-24).rsqrt()
+    loss = time_mean(sq.mul_(inv))
+    inv.mul_(scale[:, :, None] * (1.0 / t))
+    diff.mul_(inv[..., None].expand(a, s, t, 2))  # a contiguous pair: faster than broadcast
+    grad = c.new_zeros(a * k, 2 * t).index_add_(0, flat, diff.view(a * s, 2 * t))
+    return loss, grad.view_as(c)
 
 
-def norm2(v: torch.Tensor) -> torch.Tensor:
-    """Euclidean norm over a last dimension of size 2 (4x faster than vector_norm there)."""
-    if torch.is_grad_enabled() and v.requires_grad:
-        return torch.hypot(v[..., 0], v[..., 1])
-    out = v[..., 0] * v[..., 0]
-    return out.addcmul_(v[..., 1], v[..., 1]).sqrt_()
+def _nearest_two(d: torch.Tensor):
+    """(argmin, min, second min) along the last dim; second min is inf for one centre."""
+    if d.shape[-1] == 1:
+        return (
+            torch.zeros_like(d[..., 0], dtype=torch.long),
+            d[..., 0],
+            torch.full_like(d[..., 0], float("inf")),
+        )
+    val, idx = d.topk(2, dim=-1, largest=False)
+    return idx[..., 0], val[..., 0], val[..., 1]
 
 
-def pairwise_step_distances(y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """||y_s,t - c_j,t|| for all s, j, t: y [A,S,T,2], c [A,k,T,2] -> [A,S,k,T]."""
-    dx = y[:, :, None, :, 0] - c[:, None, :, :, 0]
-    dy = y[:, :, None, :, 1] - c[:, None, :, :, 1]
-    if torch.is_grad_enabled() and (y.requires_grad or c.requires_grad):
-        return torch.hypot(dx, dy)
-    # In place: this is the hot loop of every sampler, and memory traffic dominates.
-    dx.mul_(dx).addcmul_(dy, dy)
-    return dx.sqrt_()
+class NearestCentre:
+    """The exact nearest centre [A,S] among the first `size` centres for one term.
+
+    Metric terms keep an upper bound on the assigned distance and a lower bound on every
+    other; a proposal's distances are recomputed only when those bounds cross."""
+
+    def __init__(self, risk: Risk, name: str, size: int, y: torch.Tensor, c: torch.Tensor):
+        self.risk, self.name, self.size = risk, name, size
+        self.bounded = name in METRIC_TERMS
+        self.refresh_all(y, c)
+
+    def refresh_all(self, y, c):
+        self.assign, self.upper, self.lower = _nearest_two(
+            self.risk.term_loss(self.name, y, c[:, : self.size])
+        )
+
+    def update(self, y: torch.Tensor, c: torch.Tensor) -> None:
+        """Make the assignment exact for centres c."""
+        if not self.bounded:
+            self.refresh_all(y, c)
+            return
+        stale = (self.upper > self.lower - BOUND_SLACK).view(-1).nonzero()[:, 0]
+        if stale.numel() == 0:
+            return
+        a, s = self.assign.shape
+        ai = stale.div(s, rounding_mode="floor")  # flat row gathers: cheaper than 2-d indexing
+        ys = y.reshape(a * s, *y.shape[2:]).index_select(0, stale)[:, None]
+        cs = c[:, : self.size].index_select(0, ai)
+        assign, upper, lower = _nearest_two(self.risk.term_loss(self.name, ys, cs)[:, 0])
+        self.assign.view(-1).index_copy_(0, stale, assign)
+        self.upper.view(-1).index_copy_(0, stale, upper)
+        self.lower.view(-1).index_copy_(0, stale, lower)
+
+    def matched(self, y: torch.Tensor, c: torch.Tensor, scale: torch.Tensor | None = None):
+        """Loss [A,S] to the assigned centre (and the gradient, see Risk.matched); tightens
+        the upper bound."""
+        loss, grad = self.risk.matched(self.name, y, c, self.assign, scale)
+        self.upper = loss.clone()
+        return loss, grad
+
+    def keep(self, rows: torch.Tensor) -> None:
+        """Restrict the state to a subset of agents (Lloyd drops converged ones)."""
+        self.assign, self.upper, self.lower = self.assign[rows], self.upper[rows], self.lower[rows]
+
+    def moved(self, delta: torch.Tensor) -> None:
+        """Centres moved by delta [A,k] (in this term's metric): loosen the bounds."""
+        if self.bounded:
+            self.upper = self.upper + delta.gather(1, self.assign)
+            self.lower = self.lower - delta[:, : self.size].amax(-1, keepdim=True)
 
 
-def pairwise_ade(y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """ADE between every proposal and every selected trajectory: [A,S,k]."""
-    return time_mean(pairwise_step_distances(y, c))
+class Objective:
+    """R(c) over fixed proposals (y [A,S,T,2], w [A,S]) and its gradient in c, every term at
+    every level, the assignments kept exact between calls (`moved` after each step)."""
 
+    def __init__(self, risk: Risk, y: torch.Tensor, w: torch.Tensor, levels: Levels, c):
+        self.risk, self.y, self.w = risk, y, w
+        self.parts = [
+            (omega * coef, NearestCentre(risk, name, size, y, c))
+            for size, omega in levels
+            if omega
+            for name, coef in risk.terms
+            if coef
+        ]
 
-def normalise_levels(levels: Mapping[int, float] | None, k: int) -> tuple[tuple[int, float], ...]:
-    """Prefix levels for a k-selection, ascending; the plain problem is ((k, 1.0),)."""
-    if not levels:
-        return ((k, 1.0),)
-    out: dict[int, float] = {}
-    for size, omega in levels.items():
-        size = int(size)
-        if size < 1 or float(omega) < 0:
-            raise SamplingError(
-                f"ordered levels need sizes >= 1 and weights >= 0, got {size}: {omega}"
-            )
-        out[min(size, k)] = out.get(min(size, k), 0.0) + float(omega)
-    out.setdefault(k, 0.0)
-    if all(v == 0 for v in out.values()):
-        raise SamplingError("ordered level weights are all zero")
-    return tuple(sorted(out.items()))
+    def value_and_grad(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r = torch.zeros_like(self.w[:, 0])
+        grad = torch.zeros_like(c)
+        for scale, part in self.parts:
+            part.update(self.y, c)
+            loss, g = part.matched(self.y, c, scale * self.w)
+            r += scale * (self.w * loss).sum(-1)
+            grad += g
+        return r, grad
 
-
-def level_risk(
-    risk: Risk,
-    losses: dict[str, torch.Tensor],
-    weight: torch.Tensor,
-    levels: tuple[tuple[int, float], ...],
-) -> torch.Tensor:
-    """sum_i omega_i sum_r coef_r sum_s w_s min_{j < L_i} L_r[s, j]  -> [A]."""
-    total = torch.zeros(weight.shape[0], dtype=weight.dtype, device=weight.device)
-    for size, omega in levels:
-        if omega == 0:
-            continue
-        for name, coef in risk.terms:
-            best = losses[name][:, :, :size].amin(-1)
-            total = total + (omega * coef) * (weight * best).sum(-1)
-    return total
+    def moved(self, before: torch.Tensor, c: torch.Tensor) -> None:
+        for _, part in self.parts:
+            if part.bounded:
+                part.moved(self.risk.matched_loss(part.name, before, c))
 
 
 def expected_risk(
@@ -211,9 +360,8 @@ def expected_risk(
 ) -> torch.Tensor:
     """The risk under q of a selection: selection [A,k,T,2], traj [A,S,T,2], weight [A,S] -> [A].
 
-    For risk="ade" this is E_q[minADE_k]; with q = uniform weights on oracle futures it is
-    the true expected minADE_k.
-    """
+    For risk="ade" this is E_q[minADE_k]; with uniform weights on oracle futures it is the
+    true expected minADE_k."""
     spec = Risk.parse(risk, tau)
     if (
         selection_traj.dim() != 4
@@ -224,16 +372,9 @@ def expected_risk(
             f"selection {tuple(selection_traj.shape)} does not match proposals {tuple(traj.shape)} "
             "([A, k, T, 2] vs [A, S, T, 2])"
         )
-    k = selection_traj.shape[1]
     traj = torch.where(
         (weight > 0)[:, :, None, None], traj, torch.zeros((), dtype=traj.dtype, device=traj.device)
     )
     weight = weight.to(traj.dtype)
-    levels = ((k, 1.0),)
-    out = []
-    per_agent = traj.shape[1] * k * traj.shape[2]
-    with torch.no_grad():
-        for sl in agent_chunks(traj.shape[0], per_agent):
-            losses = spec.pair_losses(traj[sl], selection_traj[sl].to(traj.dtype))
-            out.append(level_risk(spec, losses, weight[sl], levels))
-    return torch.cat(out) if out else torch.zeros(0, dtype=traj.dtype, device=traj.device)
+    levels = ((selection_traj.shape[1], 1.0),)
+    return spec.value(traj, weight, selection_traj.to(traj.dtype), levels)

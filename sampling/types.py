@@ -1,4 +1,4 @@
-"""The sampler's result type and error type (the contract in DESIGN.md)."""
+"""The sampler's result type and error type (the contract in DESIGN.md), and a solver's."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import torch
 
 
 class SamplingError(ValueError):
-    """Bad sampler input (non-finite proposals, negative weights, k too large, shapes)."""
+    """Bad sampler input or options (one line naming the agent, proposal or option)."""
 
 
 @dataclass
@@ -36,3 +36,15 @@ class Selection:
         """The first k trajectories, probabilities renormalised (for ordered selections)."""
         prob = self.prob[:, :k]
         return Selection(self.traj[:, :k], prob / prob.sum(-1, keepdim=True).clamp_min(1e-12))
+
+
+@dataclass
+class Solution:
+    """An MBRM solver's output: centres [A,k,T,2], their risk [A] and the risk of the best
+    start [A] (risk <= init_risk); masses [A,k], the centres' cell masses when the solver
+    computed them (else None)."""
+
+    centres: torch.Tensor
+    risk: torch.Tensor
+    init_risk: torch.Tensor
+    masses: torch.Tensor | None = None

@@ -1,31 +1,20 @@
-"""Samplers: shapes, padding, probabilities, MBRM's optimality properties, validation."""
-
-from pathlib import Path
+"""Samplers: shapes, padding, probabilities, MBRM's optimality properties, options,
+validation. (The numba kernels against the torch path: tests/test_sampling_kernels.py.)"""
 
 import pytest
 import torch
 
-from sampling import (
-    SAMPLERS,
-    SamplingError,
-    Selection,
-    adam_kernel,
-    expected_risk,
-    get_sampler,
-    native,
-)
-from sampling.adam import adam_refine
+from sampling import SAMPLERS, SamplingError, Selection, expected_risk, get_sampler, options
+from sampling.algorithm1 import random_init, refine
 from sampling.kmedian import lloyd_weiszfeld
 from sampling.mbrm import MBRM
-from sampling.paper import paper_loop, random_init
 from sampling.risk import Risk
-from sampling.synthetic import synthetic_proposals
+from tests.fixtures.sampling import paper_loop, synthetic_proposals
 
 T = 12
-# Small settings keep the default run fast; behaviour is the same as the defaults.
-FAST = {"mbrm": {}, "oracle": {}}
-FAST_PAPER = {"mode": "paper", "steps": 48}
-ALL = [(name, FAST.get(name, {})) for name in SAMPLERS] + [("mbrm", FAST_PAPER)]
+# Paper mode at 48 Adam steps instead of 256 keeps the default run fast; every other
+# sampler runs with its defaults.
+ALL = [(name, {}) for name in SAMPLERS] + [("mbrm", {"mode": "paper", "steps": 48})]
 IDS = [n if not o.get("mode") else f"{n}-{o['mode']}" for n, o in ALL]
 PROPOSAL_SAMPLERS = ("uniform", "categorical", "topk", "kmeans", "nms_kmeans")
 
@@ -84,14 +73,14 @@ def test_probabilities_are_cell_masses(name, options, multimodal):
     d = torch.linalg.vector_norm(traj[:, :, None] - sel.traj[:, None], dim=-1).mean(-1)
     winner = d.argmin(-1)
     mass = torch.zeros_like(sel.prob).scatter_add_(1, winner, weight)
-    if name == "mbrm" and options.get("mode") != "paper" or name in PROPOSAL_SAMPLERS + ("oracle",):
-        assert torch.allclose(mass, sel.prob, atol=1e-5)
+    # Every sampler here uses the ADE cells (MBRM's default risk is ADE in both modes).
+    assert torch.allclose(mass, sel.prob, atol=1e-5)
 
 
 @pytest.mark.parametrize("mode", ["default", "paper"])
 def test_mbrm_never_worse_than_its_initialisation(mode, multimodal):
     traj, weight = multimodal
-    solver = MBRM(mode=mode, steps=64)
+    solver = MBRM(mode=mode, **({"steps": 64} if mode == "paper" else {}))
     sol = solver.solve(traj, weight, 6)
     assert (sol.risk <= sol.init_risk + 1e-5).all()
     assert (sol.risk < sol.init_risk - 1e-3).any(), "the solver should improve somewhere"
@@ -167,8 +156,8 @@ def test_ordered_selection_optimises_its_prefixes(multimodal):
 @pytest.mark.parametrize("risk", ["fde", "miss", {"ade": 1.0, "miss": 0.5}])
 def test_other_risks_improve_on_their_initialisation(risk, multimodal):
     traj, weight = multimodal
-    for mode in ("default", "paper"):
-        sol = MBRM(mode=mode, risk=risk, steps=48, polish_steps=16).solve(traj, weight, 5)
+    for options_ in ({"polish_steps": 16}, {"mode": "paper", "steps": 48}):
+        sol = MBRM(risk=risk, **options_).solve(traj, weight, 5)
         assert (sol.risk <= sol.init_risk + 1e-5).all()
         assert torch.allclose(sol.risk, expected_risk(sol.centres, traj, weight, risk), atol=1e-4)
 
@@ -187,61 +176,15 @@ def test_hand_written_gradient_matches_autograd(name):
     assert torch.allclose(grad, c.grad, atol=1e-10)
 
 
-def needs_native_kernel():
-    if adam_kernel.build().lib is None:
-        pytest.skip("no C compiler here: the fused kernel is unavailable (eager path tested)")
-
-
-@pytest.mark.parametrize("kernel", ["eager", "native"])
-def test_batched_paper_mode_equals_the_per_agent_loop(kernel):
-    if kernel == "native":
-        needs_native_kernel()
+def test_batched_paper_mode_equals_the_per_agent_loop():
+    """The torch path's iterates equal Algorithm 1 as written (autograd through torch.min,
+    torch.optim.Adam), agent by agent, in float64 (the numba kernel equals the torch path:
+    tests/test_sampling_kernels.py)."""
     traj, weight = synthetic_proposals(agents=3, members=2, seed=4, dtype=torch.float64)
     init = random_init(traj, weight, 4, seed=0)
     loop = paper_loop(traj, weight, 4, steps=20, init=init)
-    batched, _ = adam_refine(
-        traj, weight, init, Risk.parse("ade"), ((4, 1.0),), 20, 0.1, False, kernel=kernel
-    )
+    batched, _ = refine(traj, weight, init, Risk.parse("ade"), ((4, 1.0),), 20, 0.1, False)
     assert torch.allclose(loop, batched, atol=1e-9)
-
-
-@pytest.mark.parametrize("k,keep_best", [(1, True), (4, False), (4, True)])
-def test_native_kernel_equals_the_eager_path(k, keep_best):
-    """Same iterates in float64 (padding, a scaled risk, one or several centres); in float32
-    the same to rounding over a few steps. (Over hundreds of steps both paths drift apart
-    from the autograd loop and each other at the same rate: Adam's normalised steps amplify
-    rounding; the risks reached stay equal on average.)"""
-    needs_native_kernel()
-    traj, weight = padded_batch()
-    risk = Risk.parse({"ade": 2.0})
-    for dtype, steps, tol in ((torch.float64, 30, 1e-9), (torch.float32, 5, 1e-4)):
-        y, w = traj.to(dtype), weight.to(dtype)
-        y = torch.where((w > 0)[:, :, None, None], y, torch.zeros((), dtype=dtype))
-        init = random_init(y, w, k, seed=1)
-        runs = [
-            adam_refine(y, w, init, risk, ((k, 1.0),), steps, 0.1, keep_best, kernel=kernel)
-            for kernel in ("eager", "native")
-        ]
-        (eager_c, eager_r), (native_c, native_r) = runs
-        assert native_c.dtype == dtype and native_c.shape == init.shape
-        assert torch.allclose(native_c, eager_c, atol=tol)
-        assert torch.allclose(native_r, eager_r, atol=tol)
-        assert torch.allclose(native_r, expected_risk(native_c, y, w, risk), atol=tol)
-
-
-def test_native_kernel_falls_back_to_eager_with_one_warning(monkeypatch, caplog):
-    monkeypatch.setattr(native, "_BUILT", {})
-    monkeypatch.setenv("CC", "/nonexistent/cc")
-    traj, weight = synthetic_proposals(agents=3, members=2, seed=4)
-    init = random_init(traj, weight, 3, seed=0)
-    args = (traj, weight, init, Risk.parse("ade"), ((3, 1.0),), 8, 0.1)
-    with caplog.at_level("WARNING", logger="sampling.native"):
-        fallback = adam_refine(*args, kernel="native")
-        adam_refine(*args, kernel="native")  # a second call does not warn again
-    eager = adam_refine(*args, kernel="eager")
-    assert [r.levelname for r in caplog.records] == ["WARNING"]
-    assert "eager torch path" in caplog.records[0].getMessage()
-    assert torch.equal(fallback[0], eager[0]) and torch.equal(fallback[1], eager[1])
 
 
 def test_geometric_median_on_a_heavy_point_stays_on_it():
@@ -334,8 +277,12 @@ def test_bad_input_is_refused_clearly():
         get_sampler("best")
     with pytest.raises(SamplingError, match="unknown risk term"):
         get_sampler("mbrm", risk="offroad")
-    with pytest.raises(SamplingError, match="kernel must be one of native, eager"):
-        get_sampler("mbrm", mode="paper", kernel="gpu")
+    with pytest.raises(SamplingError, match="backend must be one of auto, numba, torch, got 'gpu'"):
+        get_sampler("mbrm", mode="paper", backend="gpu")
+    with pytest.raises(SamplingError, match="mode='default' has no option 'steps'"):
+        get_sampler("mbrm", steps=48)
+    with pytest.raises(SamplingError, match="runs on CPU tensors, got meta"):
+        get_sampler("mbrm", backend="numba")(traj.to("meta"), weight.to("meta"), 3)
     with pytest.raises(SamplingError, match="bad options"):
         get_sampler("topk", threshold=1.0)
     # Padding may hold NaN: only weighted proposals must be finite.
@@ -348,14 +295,32 @@ def test_bad_input_is_refused_clearly():
 
 
 def test_every_sampler_config_builds_a_working_sampler():
-    hydra = pytest.importorskip("hydra.utils")
-    omegaconf = pytest.importorskip("omegaconf")
-    configs = sorted((Path(__file__).resolve().parents[1] / "configs" / "sampler").glob("*.yaml"))
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    configs = sorted(options.CONFIGS.glob("*.yaml"))
     assert len(configs) >= 7
     traj, weight = synthetic_proposals(agents=3, members=2, seed=2)
     for path in configs:
-        cfg = omegaconf.OmegaConf.load(path)
+        cfg = OmegaConf.load(path)
         if cfg.get("mode") == "paper":
             cfg.steps = 8
-        sampler = hydra.instantiate(cfg)
-        check_selection(sampler(traj, weight, 3), 3, 3)
+        check_selection(instantiate(cfg)(traj, weight, 3), 3, 3)
+
+
+def test_option_table_and_configs_agree_with_the_code_defaults():
+    """sampling/README.md's table is what `python -m sampling.options --write` renders from
+    the code defaults and configs/sampler/*.yaml; no config names an unknown option or
+    restates a default (the code default is the one source)."""
+    configs = options.load_configs()
+    assert options.config_problems(configs) == []
+    assert options.readme_table() == options.option_table(configs), (
+        "sampling/README.md's option table is stale: run python -m sampling.options --write"
+    )
+    # Each check would catch drift: a restated default, an unknown option, a stale table.
+    drifted = {**configs, "mbrm": {**configs["mbrm"], "tol": options.code_defaults("mbrm")["tol"]}}
+    assert "restates the code default" in options.config_problems(drifted)[0]
+    typo = {**configs, "mbrm": {**configs["mbrm"], "tolerance": 1e-3}}
+    assert "'tolerance' is not an option of mbrm" in options.config_problems(typo)[0]
+    changed = {**configs, "mbrm": {**configs["mbrm"], "tol": 0.5}}
+    assert options.option_table(changed) != options.readme_table()

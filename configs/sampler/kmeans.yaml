@@ -1,7 +1,9 @@
-# KMeans: k-means++ seeded (seed), q-weighted k-means in trajectory space, then the
-# proposal nearest each centre.
+# KMeans: k-means++ seeded, q-weighted k-means in trajectory space, then the proposal
+# nearest each centre.
+# Built by hydra.utils.instantiate(cfg): sampling.get_sampler(name, **options) returns the
+# sampler (traj [A,S,T,2], weight [A,S], k) -> Selection. Options not set here take the
+# code defaults; sampling/README.md lists every option, its default and the files that
+# change it (a generated table, checked by tests/test_sampling.py).
 _target_: sampling.get_sampler
 name: kmeans
 seed: 0
-weighted: true
-max_iter: 100

@@ -1,10 +1,9 @@
-# MBRM, our default solver: greedy facility-location init, Lloyd/Weiszfeld k-median
-# refinement to convergence (tol), best of `restarts` initialisations.
+# MBRM, our default solver: greedy facility-location start, Lloyd/Weiszfeld k-median
+# rounds until the relative improvement is below tol.
+# Built by hydra.utils.instantiate(cfg): sampling.get_sampler(name, **options) returns the
+# sampler (traj [A,S,T,2], weight [A,S], k) -> Selection. Options not set here take the
+# code defaults; sampling/README.md lists every option, its default and the files that
+# change it (a generated table, checked by tests/test_sampling.py).
 _target_: sampling.get_sampler
 name: mbrm
-mode: default
-risk: ade
-restarts: 1
-tol: 1.0e-3
-max_iter: 100
 seed: 0

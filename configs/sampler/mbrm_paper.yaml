@@ -1,13 +1,9 @@
-# MBRM as in the paper (Algorithm 1): random init, Adam lr 0.1, 256 steps, batched.
+# MBRM as in the paper (Algorithm 1): random start from q, Adam (lr 0.1, 256 steps).
+# Built by hydra.utils.instantiate(cfg): sampling.get_sampler(name, **options) returns the
+# sampler (traj [A,S,T,2], weight [A,S], k) -> Selection. Options not set here take the
+# code defaults; sampling/README.md lists every option, its default and the files that
+# change it (a generated table, checked by tests/test_sampling.py).
 _target_: sampling.get_sampler
 name: mbrm
 mode: paper
-risk: ade
-steps: 256
-lr: 0.1
-init: proposals
-init_noise: 0.5
-# native: the ADE case as one fused C kernel (same iterates, ~10x less CPU); eager: torch.
-# Without a C compiler native falls back to eager with one warning line.
-kernel: native
 seed: 0

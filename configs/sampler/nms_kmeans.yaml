@@ -1,6 +1,8 @@
-# NMS+KMeans: NMS by ADE threshold (metres; tune on train_val) initialises k-means.
+# NMS+KMeans: NMS by ADE threshold (metres; evaluate.py tunes it on train_val per k when
+# nms_threshold=auto) initialises k-means.
+# Built by hydra.utils.instantiate(cfg): sampling.get_sampler(name, **options) returns the
+# sampler (traj [A,S,T,2], weight [A,S], k) -> Selection. Options not set here take the
+# code defaults; sampling/README.md lists every option, its default and the files that
+# change it (a generated table, checked by tests/test_sampling.py).
 _target_: sampling.get_sampler
 name: nms_kmeans
-threshold: 2.0
-weighted: true
-max_iter: 100

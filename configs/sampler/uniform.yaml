@@ -1,7 +1,8 @@
-# Uniform: k proposals drawn uniformly among the valid ones, without replacement.
-# Every file here is built with hydra.utils.instantiate(cfg): it calls
-# sampling.get_sampler(name, **options) and returns the sampler callable
-# (traj [A,S,T,2], weight [A,S], k) -> Selection.
+# Uniform: k valid proposals uniformly at random, without replacement.
+# Built by hydra.utils.instantiate(cfg): sampling.get_sampler(name, **options) returns the
+# sampler (traj [A,S,T,2], weight [A,S], k) -> Selection. Options not set here take the
+# code defaults; sampling/README.md lists every option, its default and the files that
+# change it (a generated table, checked by tests/test_sampling.py).
 _target_: sampling.get_sampler
 name: uniform
 seed: 0

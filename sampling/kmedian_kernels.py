@@ -1,0 +1,374 @@
+"""Numba CPU kernel of the k-median solver (sampling/kmedian.py) on the ADE risk.
+
+`kmedian_ade(traj, weight, k, levels, start, stride, max_iter, tol, slack)`
+-> (centres [A,k,T,2], risk [A], init_risk [A], masses [A,k] or None, rounds [A]): CPU
+float32/float64 tensors traj [A,S,T,2], weight [A,S] (0 = padding), levels ((size, omega),
+...) ascending, start [A,k,T,2] or None for the greedy facility-location start. The same
+definitions as kmedian.py's torch path (greedy on the strided pairwise ADE, ties to the
+lower index; exact nearest centre per level with Hamerly bounds and `slack`; one Weiszfeld
+step per round with Vardi-Zhang; relocation; tol; best iterate), equal to it in float64 up to summation order.
+masses: the cell masses of the returned centres at the level of size k (None without one).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from numba import njit
+
+from sampling.numba_threads import FASTMATH, run_blocks
+from sampling.types import SamplingError
+
+COINCIDENT = 1e-6  # metres, as kmedian.COINCIDENT
+# Rows of the per-proposal workspace `vs`.
+WEIGHT, COST, NEAREST = range(3)
+# Rows of the per-centre workspace `kv`.
+SCRATCH, USED, MASS, BEST_MASS = range(4)
+
+
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
+def _greedy(yt, vs, n, t, k, stride, table, picks):
+    """Greedy facility location on the pairwise ADE over every stride-th step (yt [2T,S]
+    proposal-minor, first n valid; weights vs[WEIGHT]): k picks into `picks`, each lowering
+    sum_s w_s min_j d_sj the most, ties to the lower index. After pick 0 the gains
+    sum_i w_i max(0, nearest_i - d_ij) are updated only where a nearest pick changed."""
+    zero = vs.dtype.type(0)
+    first = stride - 1 if stride > 1 else 0
+    step = stride if stride > 1 else 1
+    inv_m = vs.dtype.type(1.0 / len(range(first, t, step)))
+    for i in range(n):
+        for j in range(n):
+            table[i, j] = zero
+        for q in range(first, t, step):
+            xi = yt[0, q, i]
+            yi = yt[1, q, i]
+            for j in range(n):
+                dx = yt[0, q, j] - xi
+                dy = yt[1, q, j] - yi
+                table[i, j] += np.sqrt(dx * dx + dy * dy)
+        total = zero
+        for j in range(n):
+            table[i, j] *= inv_m
+            total += vs[WEIGHT, j] * table[i, j]
+        vs[COST, i] = total  # candidate i's cost as pick 0 (the table is symmetric)
+    arg = 0
+    for j in range(1, n):
+        if vs[COST, j] < vs[COST, arg]:
+            arg = j
+    picks[0] = arg
+    if k == 1:
+        return
+    for i in range(n):
+        vs[NEAREST, i] = table[arg, i]
+    for j in range(n):  # row j of the symmetric table is column j
+        total = zero
+        for i in range(n):
+            cut = vs[NEAREST, i] - table[j, i]
+            total += vs[WEIGHT, i] * (cut if cut > zero else zero)
+        vs[COST, j] = total  # now the gain of candidate j
+    closed = vs.dtype.type(-1e30)  # a picked candidate is closed for good
+    vs[COST, arg] = closed
+    for p in range(1, k):
+        arg = 0
+        for j in range(1, n):
+            if vs[COST, j] > vs[COST, arg]:
+                arg = j
+        picks[p] = arg
+        vs[COST, arg] = closed
+        if p == k - 1:
+            break
+        for i in range(n):
+            was = vs[NEAREST, i]
+            now = table[arg, i]
+            if not now < was:
+                continue
+            vs[NEAREST, i] = now
+            wi = vs[WEIGHT, i]
+            # max(0, now - d) - max(0, was - d) = max(now, min(d, was)) - was
+            for j in range(n):
+                d = table[i, j] if table[i, j] < was else was
+                vs[COST, j] += wi * ((d if d > now else now) - was)
+
+
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
+def _assign_all(yt, n, c, t, level_size, assign, bounds, acc, best, second, arg):
+    """Exact nearest and second-nearest centre (ADE, ties to the lower index) of every
+    proposal at every level into assign, bounds[0] (upper) and bounds[1] (lower),
+    vectorised over proposals."""
+    inv_t = acc.dtype.type(1.0 / t)
+    inf = acc.dtype.type(np.inf)
+    for s in range(n):
+        best[s] = inf
+        second[s] = inf
+        arg[s] = 0
+    nlev = level_size.shape[0]
+    level = 0
+    for j in range(level_size[nlev - 1]):
+        for s in range(n):
+            acc[s] = 0
+        for i in range(t):
+            cx = c[j, 0, i]
+            cy = c[j, 1, i]
+            for s in range(n):
+                dx = yt[0, i, s] - cx
+                dy = yt[1, i, s] - cy
+                acc[s] += np.sqrt(dx * dx + dy * dy)
+        for s in range(n):
+            d = acc[s] * inv_t
+            b = best[s]
+            second[s] = b if d < b else (d if d < second[s] else second[s])
+            arg[s] = j if d < b else arg[s]
+            best[s] = d if d < b else b
+        while level < nlev and level_size[level] == j + 1:
+            for s in range(n):
+                assign[level, s] = arg[s]
+                bounds[0, level, s] = best[s]
+                bounds[1, level, s] = second[s]
+            level += 1
+
+
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
+def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, bounds, vs, cs, sums,
+           contrib, kv, acc, best, second, arg):  # fmt: skip
+    """Lloyd/Weiszfeld rounds from centres c [k,2T] (planar) until the relative improvement
+    is <= tol or max_iter rounds; the best iterate goes to cs[0], its cell masses to
+    kv[BEST_MASS]. Returns (best risk, start risk, rounds)."""
+    k, t = c.shape[0], c.shape[2]
+    nlev = level_size.shape[0]
+    mass_level, max_iter = ints[0], ints[2]
+    tol = floats[0]
+    zero = vs.dtype.type(0)
+    one = vs.dtype.type(1)
+    tiny = vs.dtype.type(1e-30)
+    inv_t = vs.dtype.type(1.0 / t)
+    slack = vs.dtype.type(floats[1])
+    coincident = vs.dtype.type(COINCIDENT)
+    inf = vs.dtype.type(np.inf)
+    _assign_all(yt, n, c, t, level_size, assign, bounds, acc, best, second, arg)
+    best_r = np.inf
+    init_r = zero
+    prev = np.inf
+    it = 0
+    while True:
+        for j in range(k):
+            kv[USED, j] = zero
+            kv[MASS, j] = zero
+            for q in range(4 * t):
+                sums[j, q] = zero
+        for s in range(n):
+            vs[COST, s] = zero
+        if it:  # many stale bounds: one vectorised pass beats proposal by proposal
+            stale = 0
+            for lv in range(nlev):
+                for s in range(n):
+                    stale += bounds[0, lv, s] > bounds[1, lv, s] - slack
+            if 3 * stale > n * nlev:
+                _assign_all(yt, n, c, t, level_size, assign, bounds, acc, best, second, arg)
+        r = 0.0  # float64 accumulator
+        for lv in range(nlev):
+            size = level_size[lv]
+            omega = vs.dtype.type(level_omega[lv])
+            for s in range(n):
+                if bounds[0, lv, s] > bounds[1, lv, s] - slack:  # stale: the exact nearest
+                    near = inf
+                    runner_up = inf
+                    arg_s = 0
+                    for j in range(size):
+                        total = zero
+                        for i in range(t):
+                            dx = c[j, 0, i] - ys[s, 0, i]
+                            dy = c[j, 1, i] - ys[s, 1, i]
+                            total += np.sqrt(dx * dx + dy * dy)
+                        d = total * inv_t
+                        if d < near:
+                            runner_up = near
+                            near = d
+                            arg_s = j
+                        elif d < runner_up:
+                            runner_up = d
+                    assign[lv, s] = arg_s
+                    bounds[1, lv, s] = runner_up
+                j = assign[lv, s]
+                wl = omega * vs[WEIGHT, s]
+                # The loss, and the Weiszfeld sums of the step that follows (same centres,
+                # same assignment): one pass.
+                total = zero
+                for i in range(t):  # this proposal's terms, interleaved (x/d, y/d, 1/d, on)
+                    dx = c[j, 0, i] - ys[s, 0, i]
+                    dy = c[j, 1, i] - ys[s, 1, i]
+                    d = np.sqrt(dx * dx + dy * dy)
+                    total += d
+                    far = d > coincident
+                    inv = wl / d if far else zero
+                    contrib[4 * i] = inv * ys[s, 0, i]
+                    contrib[4 * i + 1] = inv * ys[s, 1, i]
+                    contrib[4 * i + 2] = inv
+                    contrib[4 * i + 3] = zero if far else wl
+                for q in range(4 * t):  # one contiguous add into its centre's sums
+                    sums[j, q] += contrib[q]
+                loss = total * inv_t
+                bounds[0, lv, s] = loss
+                r += wl * loss
+                vs[COST, s] += wl * loss
+                kv[USED, j] += wl
+                if lv == mass_level:
+                    kv[MASS, j] += vs[WEIGHT, s]
+        rr = vs.dtype.type(r)
+        if it == 0:
+            init_r = rr
+        if rr < best_r:
+            best_r = rr
+            for j in range(k):
+                kv[BEST_MASS, j] = kv[MASS, j]
+                for d in range(2):
+                    for i in range(t):
+                        cs[0, j, d, i] = c[j, d, i]
+        if it == max_iter or not (prev - rr) > tol * max(abs(np.float64(rr)), 1e-12):
+            break
+        prev = np.float64(rr)
+        for j in range(k):
+            for d in range(2):
+                for i in range(t):
+                    cs[1, j, d, i] = c[j, d, i]
+        # Weiszfeld with the Vardi-Zhang rule: a centre on a proposal moves only as far
+        # as the pull of the others beats the weight sitting on it.
+        for j in range(k):
+            for i in range(t):
+                den = sums[j, 4 * i + 2]
+                if not den > 0:
+                    continue
+                cx = c[j, 0, i]
+                cy = c[j, 1, i]
+                safe = den if den > tiny else tiny
+                px = sums[j, 4 * i] - den * cx
+                py = sums[j, 4 * i + 1] - den * cy
+                pull = np.sqrt(px * px + py * py)
+                stay = one
+                if pull > 0:
+                    stay = min(one, sums[j, 4 * i + 3] / (pull if pull > tiny else tiny))
+                c[j, 0, i] = (one - stay) * (sums[j, 4 * i] / safe) + stay * cx
+                c[j, 1, i] = (one - stay) * (sums[j, 4 * i + 1] / safe) + stay * cy
+        for j in range(k):  # an unused centre jumps onto the costliest proposal
+            if kv[USED, j] > 0:
+                continue
+            top = 0
+            for s in range(1, n):
+                if vs[COST, s] > vs[COST, top]:
+                    top = s
+            for d in range(2):
+                for i in range(t):
+                    c[j, d, i] = ys[top, d, i]
+            vs[COST, top] = zero
+        for j in range(k):  # loosen the bounds by how far (ADE) each centre moved
+            moved = zero
+            for i in range(t):
+                dx = c[j, 0, i] - cs[1, j, 0, i]
+                dy = c[j, 1, i] - cs[1, j, 1, i]
+                moved += np.sqrt(dx * dx + dy * dy)
+            kv[SCRATCH, j] = moved * inv_t
+        for lv in range(nlev):
+            moved_max = zero
+            for j in range(level_size[lv]):
+                moved_max = max(moved_max, kv[SCRATCH, j])
+            for s in range(n):
+                bounds[0, lv, s] += kv[SCRATCH, assign[lv, s]]
+                bounds[1, lv, s] -= moved_max
+        it += 1
+    return best_r, init_r, it
+
+
+@njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy")
+def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, ints, floats,
+                 out_c, out_r, out_r0, out_mass, out_rounds):  # fmt: skip
+    """Agents [first, stop), one workspace for all of them."""
+    s_count, t = y.shape[1], y.shape[2]
+    k = out_c.shape[1]
+    nlev = level_size.shape[0]
+    dtype = y.dtype
+    ys = np.empty((s_count, 2, t), dtype)  # valid proposals, planar (x over time, y ...)
+    yt = np.empty((2, t, s_count), dtype)  # the same, proposal-minor
+    table = np.empty((s_count, s_count), dtype)
+    vs = np.empty((3, s_count), dtype)
+    acc = np.empty(s_count, dtype)
+    best = np.empty(s_count, dtype)
+    second = np.empty(s_count, dtype)
+    c = np.empty((k, 2, t), dtype)
+    cs = np.empty((2, k, 2, t), dtype)  # best iterate, previous centres
+    sums = np.empty((k, 4 * t), dtype)  # Weiszfeld sums per step: x/d, y/d, 1/d, coincident
+    contrib = np.empty(4 * t, dtype)
+    kv = np.empty((4, k), dtype)
+    bounds = np.empty((2, nlev, s_count), dtype)  # upper, lower
+    assign = np.empty((nlev, s_count), np.int64)
+    arg = np.empty(s_count, np.int64)
+    picks = np.empty(k, np.int64)
+    for a in range(first, stop):
+        n = np.int64(0)  # (not a literal: one compiled signature per helper)
+        for s in range(s_count):
+            if w[a, s] > 0:
+                for i in range(t):
+                    ys[n, 0, i] = y[a, s, i, 0]
+                    ys[n, 1, i] = y[a, s, i, 1]
+                    yt[0, i, n] = y[a, s, i, 0]
+                    yt[1, i, n] = y[a, s, i, 1]
+                vs[WEIGHT, n] = w[a, s]
+                n += 1
+        if n < k:
+            out_rounds[a] = -1
+            continue
+        if has_start:
+            for j in range(k):
+                for i in range(t):
+                    c[j, 0, i] = start[a, j, i, 0]
+                    c[j, 1, i] = start[a, j, i, 1]
+        else:
+            _greedy(yt, vs, n, t, k, ints[1], table, picks)
+            for j in range(k):
+                for d in range(2):
+                    for i in range(t):
+                        c[j, d, i] = ys[picks[j], d, i]
+        best_r, init_r, rounds = _lloyd(
+            ys, yt, n, c, level_size, level_omega, ints, floats, assign, bounds, vs, cs, sums,
+            contrib, kv, acc, best, second, arg,
+        )  # fmt: skip
+        for j in range(k):
+            for i in range(t):
+                out_c[a, j, i, 0] = cs[0, j, 0, i]
+                out_c[a, j, i, 1] = cs[0, j, 1, i]
+            out_mass[a, j] = kv[BEST_MASS, j]
+        out_r[a] = best_r
+        out_r0[a] = init_r
+        out_rounds[a] = rounds
+
+
+def kmedian_ade(traj, weight, k, levels, start, stride, max_iter, tol, slack):
+    """See the module docstring."""
+    y = traj.detach().contiguous().numpy()
+    w = weight.detach().to(traj.dtype).contiguous().numpy()
+    a, _, t, _ = y.shape
+    kept = [(int(size), float(omega)) for size, omega in levels if omega]
+    mass_level = next((i for i, (size, _) in enumerate(kept) if size == k), -1)
+    has_start = start is not None
+    start_np = (
+        start.detach().to(traj.dtype).contiguous().numpy()
+        if has_start
+        else np.zeros((0, k, t, 2), y.dtype)
+    )
+    out_c = np.empty((a, k, t, 2), y.dtype)
+    out_r, out_r0 = np.empty(a, y.dtype), np.empty(a, y.dtype)
+    out_mass = np.zeros((a, k), y.dtype)
+    rounds = np.zeros(a, np.int64)
+    args = (
+        y, w, start_np, has_start,
+        np.array([size for size, _ in kept], np.int64),
+        np.array([omega for _, omega in kept], np.float64),
+        np.array([mass_level, stride, max_iter], np.int64),
+        np.array([tol, slack], np.float64),
+        out_c, out_r, out_r0, out_mass, rounds,
+    )  # fmt: skip
+    run_blocks(_solve_block, a, args)
+    if (rounds < 0).any():
+        agent = int(np.flatnonzero(rounds < 0)[0])
+        raise SamplingError(f"agent {agent} has fewer than k={k} valid (non-zero weight) proposals")
+    masses = torch.from_numpy(out_mass) if mass_level >= 0 else None
+    return (torch.from_numpy(out_c), torch.from_numpy(out_r), torch.from_numpy(out_r0), masses,
+            torch.from_numpy(rounds))  # fmt: skip

@@ -1,0 +1,179 @@
+"""The numba kernels (sampling/*_kernels.py) against the torch path, which is the reference:
+each algorithm once in float64 to 1e-9, float32 to rounding, and the kernels' own cases."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from sampling import SamplingError, kmedian_kernels, numba_threads
+from sampling.mbrm import MBRM
+from sampling.risk import BOUND_SLACK, gather_traj
+from sampling.validation import check_inputs
+from tests.fixtures.sampling import synthetic_proposals
+
+T = 12
+REPO = Path(__file__).resolve().parents[1]
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def padded(dtype=torch.float64, agents=12, seed=5):
+    """Synthetic agents with 0 to 11 padded proposals (NaN in the padding of agent 1,
+    300 m away in the others')."""
+    traj, weight = synthetic_proposals(agents=agents, members=4, seed=seed, dtype=dtype)
+    for a in range(agents):
+        if a % 12:
+            weight[a, -(a % 12) :] = 0
+            traj[a, -(a % 12) :] = float("nan") if a == 1 else 300.0
+    return check_inputs(traj, weight / weight.sum(-1, keepdim=True), 6)
+
+
+def solve_both(traj, weight, k, **options):
+    return [MBRM(backend=b, **options).solve(traj, weight, k) for b in ("numba", "torch")]
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"ordered": {1: 1.0, 3: 0.5, 6: 1.0}, "restarts": 3, "tol": 1e-6}],
+    ids=["single", "ordered-3-starts"],
+)
+def test_default_solver_equals_the_torch_path_in_float64(options):
+    """Same greedy (or NMS / farthest-point) starts, same rounds, same best iterate."""
+    traj, weight = padded()
+    fast, ref = solve_both(traj, weight, 6, **options)
+    assert fast.centres.dtype == torch.float64 and fast.centres.shape == ref.centres.shape
+    assert torch.allclose(fast.centres, ref.centres, atol=1e-9)
+    assert torch.allclose(fast.risk, ref.risk, atol=1e-10)
+    assert torch.allclose(fast.init_risk, ref.init_risk, atol=1e-10)
+    # The kernel's own cell masses are those of its centres.
+    fast_sel = MBRM(backend="numba", **options)(traj, weight, 6)
+    ref_sel = MBRM(backend="torch", **options)(traj, weight, 6)
+    assert torch.allclose(fast_sel.prob, ref_sel.prob, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{"init": "proposals", "keep_best": False}, {"init": "gaussian", "risk": {"ade": 2.0}}],
+    ids=["proposals-last", "gaussian-best-scaled"],
+)
+def test_algorithm1_equals_the_torch_path_in_float64(options):
+    """Same iterates over 30 steps (padding, both starts, the last or the best iterate, a
+    scaled risk). Over hundreds of steps Adam's normalised steps amplify rounding, so any
+    two implementations drift apart at the same rate (sampling/README.md)."""
+    traj, weight = padded()
+    fast, ref = solve_both(traj, weight, 4, mode="paper", steps=30, **options)
+    assert fast.centres.dtype == torch.float64
+    assert torch.allclose(fast.centres, ref.centres, atol=1e-9)
+    assert torch.allclose(fast.risk, ref.risk, atol=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["default", "paper"])
+def test_float32_matches_the_torch_path_to_rounding(mode):
+    traj, weight = padded(dtype=torch.float32, agents=48, seed=3)
+    steps = {"steps": 5} if mode == "paper" else {}
+    fast, ref = solve_both(traj, weight, 6, mode=mode, **steps)
+    assert fast.centres.dtype == torch.float32
+    assert torch.allclose(fast.init_risk, ref.init_risk, rtol=1e-5)
+    # A near-tie can flip a stopping decision in float32; the mean risk stays the same.
+    assert abs(float(fast.risk.mean() - ref.risk.mean())) < 1e-4
+    assert (fast.risk <= fast.init_risk).all()
+
+
+def test_default_kernel_is_never_worse_than_a_given_start():
+    traj, weight = padded(agents=24, seed=9)
+    levels = ((1, 1.0), (3, 0.5), (6, 1.0))
+    for start in (traj[:, :6].clone(), traj[:, 10:16].clone()):
+        _, risk, init_risk, _, rounds = kmedian_kernels.kmedian_ade(
+            traj, weight, 6, levels, start, 12, 100, 2e-2, BOUND_SLACK
+        )
+        assert (risk <= init_risk).all()
+        assert (risk < init_risk).float().mean() > 0.5 and (rounds >= 1).all()  # it moves
+
+
+def test_empty_centre_jumps_onto_the_costliest_proposal():
+    """Two identical starting centres: the second wins no proposal (ties go to the first),
+    so after one round it sits on the proposal that cost the most under the start."""
+    traj, weight = padded(agents=4, seed=2)
+    start = traj[:, [0, 0, 5, 9, 20, 30]].clone()
+    centres, risk, init_risk, _, _ = kmedian_kernels.kmedian_ade(
+        traj, weight, 6, ((6, 1.0),), start, 12, 1, 2e-2, BOUND_SLACK
+    )
+    assert (risk < init_risk).all()
+    ade = (traj[:, :, None] - start[:, None]).norm(dim=-1).mean(-1)  # [A,S,k]
+    costliest = (weight * ade.amin(-1)).argmax(-1)
+    assert torch.allclose(centres[:, 1], gather_traj(traj, costliest[:, None])[:, 0])
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_geometric_median_stays_on_a_heavy_point(backend):
+    """Vardi-Zhang: the 1-median of (0, 1, 10) with 60% of the mass on 1 is that point."""
+    t = torch.ones(T, 1, dtype=torch.float64)
+    traj = torch.stack([torch.cat([x * t, 0 * t], -1) for x in (0.0, 1.0, 10.0)])[None]
+    weight = torch.tensor([[0.2, 0.6, 0.2]], dtype=torch.float64)
+    sel = MBRM(backend=backend, tol=1e-9, max_iter=200)(traj, weight, 1)
+    assert torch.allclose(sel.traj[0, 0, :, 0], torch.ones(T, dtype=torch.float64), atol=1e-6)
+
+
+def test_too_few_valid_proposals_is_an_error():
+    traj, weight = padded(agents=3)
+    weight = weight.clone()
+    weight[2, 3:] = 0
+    with pytest.raises(SamplingError, match="agent 2 has fewer than k=6"):
+        kmedian_kernels.kmedian_ade(traj, weight, 6, ((6, 1.0),), None, 12, 100, 2e-2, 1e-5)
+
+
+def test_kernels_use_the_callers_thread_count(monkeypatch):
+    """One torch thread: no pool at all; two: a pool of two, and the same selection."""
+    pools = []
+    real = numba_threads.ThreadPoolExecutor
+
+    def recording(max_workers):
+        pools.append(max_workers)
+        return real(max_workers=max_workers)
+
+    monkeypatch.setattr(numba_threads, "ThreadPoolExecutor", recording)
+    traj, weight = synthetic_proposals(agents=100, members=3, seed=1)
+    before = torch.get_num_threads()
+    try:
+        one = MBRM()(traj, weight, 5)
+        assert pools == []
+        torch.set_num_threads(2)
+        two = MBRM()(traj, weight, 5)
+    finally:
+        torch.set_num_threads(before)
+    assert pools == [2]
+    assert torch.equal(one.traj, two.traj) and torch.equal(one.prob, two.prob)
+
+
+def test_runs_without_a_c_compiler(tmp_path):
+    """Both MBRM modes in a fresh process whose PATH holds only a python link, CC unset."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "python").symlink_to(sys.executable)
+    env = {k: v for k, v in os.environ.items() if k not in ("CC", "CXX")}
+    env.update(PATH=str(bin_dir), PYTHONPATH=str(REPO))
+    script = (
+        "import shutil, torch\n"
+        "assert not any(shutil.which(c) for c in ('cc', 'gcc', 'clang')), 'a compiler on PATH'\n"
+        "from sampling import get_sampler\n"
+        "from tests.fixtures.sampling import synthetic_proposals\n"
+        "traj, weight = synthetic_proposals(agents=40, members=3)\n"
+        "for options in ({}, {'mode': 'paper', 'steps': 8}):\n"
+        "    sel = get_sampler('mbrm', backend='numba', **options)(traj, weight, 5)\n"
+        "    assert torch.isfinite(sel.traj).all()\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "ok"
