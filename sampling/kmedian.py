@@ -1,18 +1,14 @@
 """The default MBRM solver (`mode="default"`): the ADE risk as a weighted k-median problem.
 
-`KMedian(restarts, max_iter, tol, weiszfeld_iters, greedy_time_stride, nms_threshold,
-polish_steps, polish_lr).solve(traj, weight, k, risk, levels, seed, backend)` -> Solution.
-
-Starts: 1 greedy facility location on the pairwise ADE over every greedy_time_stride-th
-step, 2 NMS picks (nms_threshold m), 3 weighted farthest point, more: seeded random
-farthest-point draws. Each start is refined by Lloyd rounds (exact nearest centre per
-level; one or more Weiszfeld steps per centre and time step, Vardi-Zhang at coincident
-points; an unused centre jumps onto the costliest proposal) until an agent's relative
-improvement is <= tol or max_iter rounds, keeping the best iterate; per agent the best
-start wins (ties: the earlier). Risks other than plain ADE: both ends are scored under
-the true risk, then `polish_steps` Adam steps (lr polish_lr, Algorithm 1's refine) on it.
-backend="numba" runs plain ADE with up to 3 starts, one Weiszfeld step per round and no
-polish in kmedian_kernels (the cell masses come with it); anything else runs in torch.
+`KMedian(**options).solve(traj, weight, k, risk, levels, seed, backend)` -> Solution, never
+worse than its best start. Starts, one per restart: greedy facility location (on every
+greedy_time_stride-th step), NMS picks (nms_threshold m), the weighted farthest point, then
+seeded random farthest-point draws. Lloyd rounds (exact nearest centre per level,
+weiszfeld_iters Weiszfeld steps, relocation of unused centres) until the relative
+improvement is <= tol or max_iter rounds. Risks other than plain ADE: the best end under
+the true risk, then polish_steps Adam steps at polish_lr on it (None: 0 for ADE, else 64).
+backend="numba" runs what kmedian_kernels covers (plain ADE, <= 3 starts, one Weiszfeld
+step, no polish, CPU float32/64); everything else runs in torch.
 """
 
 from __future__ import annotations

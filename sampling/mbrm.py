@@ -19,7 +19,7 @@ import torch
 from sampling.algorithm1 import Algorithm1
 from sampling.cells import finalise
 from sampling.kmedian import KMedian
-from sampling.risk import Risk, normalise_levels
+from sampling.risk import Levels, Risk
 from sampling.types import SamplingError, Selection, Solution
 from sampling.validation import check_inputs
 
@@ -56,6 +56,7 @@ class MBRM:
         self.mode, self.backend, self.seed = mode, backend, int(seed)
         self.risk = Risk.parse(risk, tau)
         self.ordered = dict(DEFAULT_ORDER_LEVELS if ordered is True else ordered or {}) or None
+        prefix_levels(self.ordered, 1 << 30)  # bad levels fail here, not on the first call
         self.solver = solver(**options)
 
     def __call__(self, traj: torch.Tensor, weight: torch.Tensor, k: int) -> Selection:
@@ -82,6 +83,24 @@ class MBRM:
                 f"mbrm backend='numba' runs on CPU tensors, got {traj.device.type}; "
                 "use backend='auto' or 'torch'"
             )
-        levels = normalise_levels(self.ordered, k)
+        levels = prefix_levels(self.ordered, k)
         with torch.no_grad():
             return self.solver.solve(traj, weight, k, self.risk, levels, self.seed, backend)
+
+
+def prefix_levels(levels: Mapping[int, float] | None, k: int) -> Levels:
+    """Prefix levels for a k-selection, ascending; the plain problem is ((k, 1.0),)."""
+    if not levels:
+        return ((k, 1.0),)
+    out: dict[int, float] = {}
+    for size, omega in levels.items():
+        size = int(size)
+        if size < 1 or float(omega) < 0:
+            raise SamplingError(
+                f"ordered levels need sizes >= 1 and weights >= 0, got {size}: {omega}"
+            )
+        out[min(size, k)] = out.get(min(size, k), 0.0) + float(omega)
+    out.setdefault(k, 0.0)
+    if all(v == 0 for v in out.values()):
+        raise SamplingError("ordered level weights are all zero")
+    return tuple(sorted(out.items()))

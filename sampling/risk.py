@@ -3,17 +3,15 @@
     R(C) = sum_i omega_i sum_r coef_r sum_s w_s min_{j < L_i} L_r(y_s, c_j)
 
 over proposals y [A,S,T,2] with weights w [A,S], a selection C [A,k,T,2], prefix levels
-((L_i, omega_i), ...) (the plain problem is ((k, 1.0),)) and terms L_r: "ade" (mean_t
+((L_i, omega_i), ...) (the plain problem: ((k, 1.0),)) and terms L_r: "ade" (mean_t
 ||y_t - c_t||), "fde" (||y_T - c_T||), "miss" (sigmoid((max_t ||y_t - c_t|| - 2 m) / tau)).
 
-- `Risk.parse(spec, tau)`: "ade" or {"ade": 1.0, "miss": 0.5} -> Risk (SamplingError if bad).
-- `Risk.value(traj, weight, centres, levels)` -> [A]; `expected_risk` is the public form.
-- `Risk.cell_distance(y, c)` -> [A,S,k]: the coefficient-weighted sum of the terms, the
-  distance that defines each selected trajectory's cell.
-- `Objective(risk, y, w, levels, c)`: value and gradient of R at c, with each proposal's
-  nearest centre kept exact across small moves (`moved`); Algorithm 1's step.
-- `NearestCentre`: that exact assignment for one term at one level (Hamerly bounds for
-  metric terms, BOUND_SLACK metres of slack for float rounding).
+- `Risk.parse(spec, tau)`: "ade" or {"ade": 1.0, "miss": 0.5} -> Risk (SamplingError if bad);
+- `Risk.value(traj, weight, centres, levels)` -> [A]; `expected_risk`, its public form;
+- `Risk.cell_distance(y, c)` -> [A,S,k], the distance that defines cells;
+- `Objective(risk, y, w, levels, c).value_and_grad(c)` -> (R [A], dR/dc [A,k,T,2]), the
+  assignments kept exact between calls (`moved(before, c)` after each step);
+- `NearestCentre`: that exact assignment for one term at one level.
 """
 
 from __future__ import annotations
@@ -74,24 +72,6 @@ def pairwise_step_distances(y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
 def pairwise_ade(y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
     """ADE between every proposal and every selected trajectory: [A,S,k]."""
     return time_mean(pairwise_step_distances(y, c))
-
-
-def normalise_levels(levels: Mapping[int, float] | None, k: int) -> Levels:
-    """Prefix levels for a k-selection, ascending; the plain problem is ((k, 1.0),)."""
-    if not levels:
-        return ((k, 1.0),)
-    out: dict[int, float] = {}
-    for size, omega in levels.items():
-        size = int(size)
-        if size < 1 or float(omega) < 0:
-            raise SamplingError(
-                f"ordered levels need sizes >= 1 and weights >= 0, got {size}: {omega}"
-            )
-        out[min(size, k)] = out.get(min(size, k), 0.0) + float(omega)
-    out.setdefault(k, 0.0)
-    if all(v == 0 for v in out.values()):
-        raise SamplingError("ordered level weights are all zero")
-    return tuple(sorted(out.items()))
 
 
 def flat_assignment(assign: torch.Tensor, k: int) -> torch.Tensor:

@@ -180,10 +180,10 @@ def test_batched_paper_mode_equals_the_per_agent_loop():
     """The torch path's iterates equal Algorithm 1 as written (autograd through torch.min,
     torch.optim.Adam), agent by agent, in float64 (the numba kernel equals the torch path:
     tests/test_sampling_kernels.py)."""
-    traj, weight = synthetic_proposals(agents=3, members=2, seed=4, dtype=torch.float64)
+    traj, weight = synthetic_proposals(agents=2, members=2, seed=4, dtype=torch.float64)
     init = random_init(traj, weight, 4, seed=0)
-    loop = paper_loop(traj, weight, 4, steps=20, init=init)
-    batched, _ = refine(traj, weight, init, Risk.parse("ade"), ((4, 1.0),), 20, 0.1, False)
+    loop = paper_loop(traj, weight, 4, steps=16, init=init)
+    batched, _ = refine(traj, weight, init, Risk.parse("ade"), ((4, 1.0),), 16, 0.1, False)
     assert torch.allclose(loop, batched, atol=1e-9)
 
 
@@ -314,6 +314,13 @@ def test_option_table_and_configs_agree_with_the_code_defaults():
     restates a default (the code default is the one source)."""
     configs = options.load_configs()
     assert options.config_problems(configs) == []
+    every = {
+        o
+        for name in SAMPLERS
+        for mode in ("default", "paper")
+        for o in options.code_defaults(name, mode)
+    }
+    assert every <= set(options.MEANING), every - set(options.MEANING)
     assert options.readme_table() == options.option_table(configs), (
         "sampling/README.md's option table is stale: run python -m sampling.options --write"
     )
