@@ -46,7 +46,7 @@ MAX_KERNEL_LEVELS = 16
 class KMedian:
     restarts: int = 1
     max_iter: int = 100
-    tol: float = 2e-2
+    tol: float = 1e-3
     weiszfeld_iters: int = 1
     greedy_time_stride: int = 12
     nms_threshold: float = 2.0
