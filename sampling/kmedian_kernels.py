@@ -6,8 +6,9 @@ float32/float64 tensors traj [A,S,T,2], weight [A,S] (0 = padding), levels ((siz
 ...) ascending, start [A,k,T,2] or None for the greedy facility-location start. The same
 definitions as kmedian.py's torch path (greedy on the strided pairwise ADE, ties to the
 lower index; exact nearest centre per level with Hamerly bounds and `slack`; one Weiszfeld
-step per round with Vardi-Zhang; relocation; tol; best iterate), equal to it in float64 up to summation order.
-masses: the cell masses of the returned centres at the level of size k (None without one).
+step per round with Vardi-Zhang; relocation; tol; best iterate), equal to it in float64 up
+to summation order. masses: the cell masses of the returned centres at the level of size k
+(None without one). rounds: the rounds each agent ran.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ SCRATCH, USED, MASS, BEST_MASS = range(4)
 
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy")
 def _greedy(yt, vs, n, t, k, stride, table, picks):
-    """Greedy facility location on the pairwise ADE over every stride-th step (yt [2T,S]
+    """Greedy facility location on the pairwise ADE over every stride-th step (yt [2,T,S]
     proposal-minor, first n valid; weights vs[WEIGHT]): k picks into `picks`, each lowering
     sum_s w_s min_j d_sj the most, ties to the lower index. After pick 0 the gains
     sum_i w_i max(0, nearest_i - d_ij) are updated only where a nearest pick changed."""
@@ -130,9 +131,9 @@ def _assign_all(yt, n, c, t, level_size, assign, bounds, acc, best, second, arg)
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy")
 def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, bounds, vs, cs, sums,
            contrib, kv, acc, best, second, arg):  # fmt: skip
-    """Lloyd/Weiszfeld rounds from centres c [k,2T] (planar) until the relative improvement
-    is <= tol or max_iter rounds; the best iterate goes to cs[0], its cell masses to
-    kv[BEST_MASS]. Returns (best risk, start risk, rounds)."""
+    """Lloyd/Weiszfeld rounds from centres c [k,2,T] until the relative improvement is <= tol
+    or max_iter rounds; the best iterate goes to cs[0], its cell masses to kv[BEST_MASS].
+    Returns (best risk, start risk, rounds)."""
     k, t = c.shape[0], c.shape[2]
     nlev = level_size.shape[0]
     mass_level, max_iter = ints[0], ints[2]

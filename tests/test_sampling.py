@@ -124,12 +124,14 @@ def test_two_clusters_land_on_both_with_their_masses(name, options):
     ids=["topk", "nms_kmeans", "mbrm", "mbrm-restarts", "oracle"],
 )
 def test_permutation_invariance_over_proposal_order(name, options, multimodal):
-    traj, weight = multimodal
+    # float64: in float32 the summation order alone moves MBRM's centres by ~1e-5 relative
+    # over its rounds (both backends alike).
+    traj, weight = (x.double() for x in multimodal)
     perm = torch.randperm(traj.shape[1], generator=torch.Generator().manual_seed(5))
     sampler = get_sampler(name, **options)
     a, b = sampler(traj, weight, 5), sampler(traj[:, perm], weight[:, perm], 5)
-    assert torch.allclose(a.traj, b.traj, atol=1e-4)
-    assert torch.allclose(a.prob, b.prob, atol=1e-6)
+    assert torch.allclose(a.traj, b.traj, atol=1e-8)
+    assert torch.allclose(a.prob, b.prob, atol=1e-12)
 
 
 def test_default_mode_beats_paper_mode(multimodal):
