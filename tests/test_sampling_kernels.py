@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from sampling import SamplingError, kmedian_kernels, numba_threads
+from sampling import SamplingError, algorithm1_kernels, kmedian_kernels, numba_threads
 from sampling.mbrm import MBRM
 from sampling.risk import BOUND_SLACK, gather_traj
 from sampling.validation import check_inputs
@@ -116,6 +116,38 @@ def test_geometric_median_stays_on_a_heavy_point(backend):
     weight = torch.tensor([[0.2, 0.6, 0.2]], dtype=torch.float64)
     sel = MBRM(backend=backend, tol=1e-9, max_iter=200)(traj, weight, 1)
     assert torch.allclose(sel.traj[0, 0, :, 0], torch.ones(T, dtype=torch.float64), atol=1e-6)
+
+
+def test_numba_runs_exactly_where_its_kernels_apply(monkeypatch):
+    """backend auto on CPU: the kernels for what they cover, the torch path for the rest."""
+    calls = []
+    for module, name in ((kmedian_kernels, "kmedian_ade"), (algorithm1_kernels, "adam_ade")):
+        real = getattr(module, name)
+        monkeypatch.setattr(
+            module, name, lambda *a, _n=name, _f=real, **kw: calls.append(_n) or _f(*a, **kw)
+        )
+    traj, weight = padded(dtype=torch.float32, agents=3)
+    cases = [
+        ({}, ["kmedian_ade"]),
+        ({"ordered": True}, ["kmedian_ade"]),
+        ({"restarts": 3}, ["kmedian_ade"] * 3),
+        ({"backend": "torch"}, []),
+        ({"restarts": 4}, []),
+        ({"weiszfeld_iters": 2}, []),
+        ({"risk": "fde", "polish_steps": 2}, []),
+        ({"polish_steps": 2}, ["adam_ade"]),  # torch k-median, then the kernel's Adam polish
+        ({"mode": "paper", "steps": 2}, ["adam_ade"]),
+        ({"mode": "paper", "steps": 2, "init": "gaussian"}, ["adam_ade"]),
+        ({"mode": "paper", "steps": 2, "ordered": True}, []),
+        ({"mode": "paper", "steps": 2, "risk": "miss"}, []),
+    ]
+    for options, expected in cases:
+        calls.clear()
+        MBRM(**options)(traj, weight, 6)
+        assert calls == expected, options
+    calls.clear()
+    MBRM()(traj.double(), weight.double(), 6)  # float64 too
+    assert calls == ["kmedian_ade"]
 
 
 def test_too_few_valid_proposals_is_an_error():
