@@ -4,8 +4,17 @@
 `expected_risk(selection, traj, weight)` -> E_q[minADE_k] per agent. See README.md.
 """
 
+from sampling.offroad import OffroadField
 from sampling.registry import SAMPLERS, Sampler, get_sampler
 from sampling.risk import expected_risk
 from sampling.types import SamplingError, Selection
 
-__all__ = ["SAMPLERS", "Sampler", "SamplingError", "Selection", "expected_risk", "get_sampler"]
+__all__ = [
+    "SAMPLERS",
+    "OffroadField",
+    "Sampler",
+    "SamplingError",
+    "Selection",
+    "expected_risk",
+    "get_sampler",
+]

@@ -100,7 +100,9 @@ def refine(
     per_agent = traj.shape[1] * centres.shape[1] * traj.shape[2]
     out_c, out_r = [], []
     for sl in agent_chunks(traj.shape[0], per_agent, ADAM_CHUNK_ELEMENTS):
-        c, r = _refine_torch(traj[sl], weight[sl], centres[sl], risk, levels, steps, lr, keep_best)
+        c, r = _refine_torch(
+            traj[sl], weight[sl], centres[sl], risk.rows(sl), levels, steps, lr, keep_best
+        )
         out_c.append(c)
         out_r.append(r)
     return torch.cat(out_c), torch.cat(out_r)

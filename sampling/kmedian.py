@@ -68,14 +68,22 @@ class KMedian:
 
     def solve(self, traj, weight, k: int, risk: Risk, levels: Levels, seed: int, backend: str):
         polish = (0 if risk.is_ade else 64) if self.polish_steps is None else self.polish_steps
-        if backend == "numba" and polish == 0 and self._kernel_applies(traj, risk, levels):
-            return self._solve_numba(traj, weight, k, levels)
-        per_agent = traj.shape[1] * k * traj.shape[2]
-        parts = [
-            self._solve_torch(traj[sl], weight[sl], k, risk, levels, seed + sl.start)
-            for sl in agent_chunks(traj.shape[0], per_agent, SOLVER_CHUNK_ELEMENTS)
-        ]
-        centres, value, init_risk = (torch.cat(p) for p in zip(*parts, strict=True))
+        # A map term leaves the k-median's ADE part to the kernel, then polishes on it all.
+        base = risk.pairs_only if risk.selection_terms else risk
+        kernel = backend == "numba" and self._kernel_applies(traj, base, levels)
+        if kernel and (polish == 0 or base is not risk):
+            solution = self._solve_numba(traj, weight, k, levels)
+            if base is risk:
+                return solution
+            value = risk.value(traj, weight, solution.centres, levels)
+            centres, init_risk = solution.centres, value
+        else:
+            per_agent = traj.shape[1] * k * traj.shape[2]
+            parts = [
+                self._solve_torch(traj[sl], weight[sl], k, risk.rows(sl), levels, seed + sl.start)
+                for sl in agent_chunks(traj.shape[0], per_agent, SOLVER_CHUNK_ELEMENTS)
+            ]
+            centres, value, init_risk = (torch.cat(p) for p in zip(*parts, strict=True))
         if polish > 0:
             centres, value = refine(
                 traj, weight, centres, risk, levels, polish, self.polish_lr, True, backend

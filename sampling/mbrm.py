@@ -19,6 +19,7 @@ import torch
 from sampling.algorithm1 import Algorithm1
 from sampling.cells import finalise
 from sampling.kmedian import KMedian
+from sampling.offroad import OffroadField
 from sampling.risk import Levels, Risk
 from sampling.types import SamplingError, Selection, Solution
 from sampling.validation import check_inputs
@@ -59,9 +60,12 @@ class MBRM:
         prefix_levels(self.ordered, 1 << 30)  # bad levels fail here, not on the first call
         self.solver = solver(**options)
 
-    def __call__(self, traj: torch.Tensor, weight: torch.Tensor, k: int) -> Selection:
+    def __call__(
+        self, traj: torch.Tensor, weight: torch.Tensor, k: int, field: OffroadField | None = None
+    ) -> Selection:
+        """``field``: the drivable-area grids a risk with an "offroad" term needs."""
         traj, weight = check_inputs(traj, weight, k)
-        solution = self.solve(traj, weight, k, checked=True)
+        solution = self.solve(traj, weight, k, checked=True, field=field)
         return finalise(
             solution.centres,
             traj,
@@ -71,10 +75,19 @@ class MBRM:
             masses=solution.masses,
         )
 
-    def solve(self, traj, weight, k: int, checked: bool = False) -> Solution:
+    def solve(
+        self, traj, weight, k: int, checked: bool = False, field: OffroadField | None = None
+    ) -> Solution:
         """The solver's raw output (centres, their risk, the start's risk)."""
         if not checked:
             traj, weight = check_inputs(traj, weight, k)
+        if field is not None:
+            if field.agents != traj.shape[0]:
+                raise SamplingError(
+                    f"the offroad field has {field.agents} agents, the proposals {traj.shape[0]}"
+                )
+            field = field.to(traj.device, traj.dtype)
+        risk = self.risk.bind(field)
         backend = self.backend
         if backend == "auto":
             backend = "numba" if traj.device.type == "cpu" else "torch"
@@ -85,7 +98,7 @@ class MBRM:
             )
         levels = prefix_levels(self.ordered, k)
         with torch.no_grad():
-            return self.solver.solve(traj, weight, k, self.risk, levels, self.seed, backend)
+            return self.solver.solve(traj, weight, k, risk, levels, self.seed, backend)
 
 
 def prefix_levels(levels: Mapping[int, float] | None, k: int) -> Levels:

@@ -17,13 +17,15 @@ over proposals y [A,S,T,2] with weights w [A,S], a selection C [A,k,T,2], prefix
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import torch
 
+from sampling.offroad import OffroadField
 from sampling.types import SamplingError
 
-RISK_TERMS = ("ade", "fde", "miss")
+RISK_TERMS = ("ade", "fde", "miss", "offroad")
+SELECTION_TERMS = ("offroad",)  # terms of each selected trajectory alone, not of pairs
 METRIC_TERMS = ("ade", "fde")  # distances in c: the triangle inequality bounds their change
 BOUND_SLACK = 1e-5
 # Elements of one [chunk, S, k, T] intermediate (2 MiB in float32: cache-sized passes).
@@ -93,6 +95,7 @@ class Risk:
     terms: tuple[tuple[str, float], ...]
     tau: float = 0.25
     miss_threshold: float = 2.0
+    field: OffroadField | None = field(default=None, compare=False, repr=False)
 
     @classmethod
     def parse(
@@ -121,6 +124,55 @@ class Risk:
         """The paper's risk (one ADE term): what the numba kernels and Lloyd solve."""
         return len(self.terms) == 1 and self.terms[0][0] == "ade"
 
+    @property
+    def pair_terms(self) -> tuple[tuple[str, float], ...]:
+        """The terms between proposals and selected trajectories (what defines cells)."""
+        return tuple((n, c) for n, c in self.terms if n not in SELECTION_TERMS)
+
+    @property
+    def selection_terms(self) -> tuple[tuple[str, float], ...]:
+        return tuple((n, c) for n, c in self.terms if n in SELECTION_TERMS and c)
+
+    @property
+    def pairs_only(self) -> Risk:
+        """The risk without its selection terms (e.g. the ADE part of ade + offroad)."""
+        return replace(self, terms=self.pair_terms or (("ade", 0.0),), field=None)
+
+    def bind(self, offroad: OffroadField | None) -> Risk:
+        """This risk with the per-call tensors of its selection terms."""
+        if self.selection_terms and offroad is None:
+            raise SamplingError(
+                "risk term 'offroad' needs the drivable-area field: call the sampler with "
+                "field=OffroadField(grid, origin, resolution, map_index, offset)"
+            )
+        return replace(self, field=offroad) if self.selection_terms else self
+
+    def rows(self, index: slice | torch.Tensor) -> Risk:
+        """The risk of some agents only (chunks and active sets of a solver)."""
+        return self if self.field is None else replace(self, field=self.field.subset(index))
+
+    def selection_risk(self, centres: torch.Tensor, levels: Levels) -> torch.Tensor:
+        """sum_i omega_i sum_r coef_r mean_{j < L_i} P_r(c_j) [A] of the selection terms."""
+        total = centres.new_zeros(centres.shape[0])
+        if not self.selection_terms:
+            return total
+        penalty = self.field.penalty(centres)  # [A, k]
+        for size, omega in levels:
+            for _, coef in self.selection_terms:
+                total = total + (omega * coef) * penalty[:, :size].mean(-1)
+        return total
+
+    def selection_grad(self, centres: torch.Tensor, levels: Levels):
+        """selection_risk [A] and its gradient [A,k,T,2]."""
+        penalty, grad = self.field.penalty_grad(centres)
+        scale = centres.new_zeros(centres.shape[1])
+        total = centres.new_zeros(centres.shape[0])
+        for size, omega in levels:
+            for _, coef in self.selection_terms:
+                total = total + (omega * coef) * penalty[:, :size].mean(-1)
+                scale[:size] += omega * coef / size
+        return total, grad * scale[None, :, None, None]
+
     # ------------------------------------------------------------ losses of pairs
 
     def _from_steps(self, name: str, steps: torch.Tensor) -> torch.Tensor:
@@ -140,17 +192,17 @@ class Risk:
     def pair_losses(self, y: torch.Tensor, c: torch.Tensor) -> dict[str, torch.Tensor]:
         """Every term between proposals y [A,S,T,2] and selection c [A,k,T,2]: [A,S,k]."""
         steps = None
-        if any(name != "fde" for name, _ in self.terms):
+        if any(name != "fde" for name, _ in self.pair_terms):
             steps = pairwise_step_distances(y, c)
         return {
             name: self.term_loss(name, y, c) if steps is None else self._from_steps(name, steps)
-            for name, _ in self.terms
+            for name, _ in self.pair_terms
         }
 
     def cell_distance(self, y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """The distance that defines cells [A,S,k]: the coefficient-weighted sum of terms."""
         losses = self.pair_losses(y, c)
-        return sum(coef * losses[name] for name, coef in self.terms)
+        return sum(coef * losses[name] for name, coef in self.pair_terms)
 
     def matched_loss(self, name: str, y: torch.Tensor, c_matched: torch.Tensor) -> torch.Tensor:
         """One term between y [A,S,T,2] and the trajectory matched to each [A,S,T,2]: [A,S]."""
@@ -202,7 +254,7 @@ class Risk:
         for size, omega in levels:
             if omega == 0:
                 continue
-            for name, coef in self.terms:
+            for name, coef in self.pair_terms:
                 best = losses[name][:, :, :size].amin(-1)
                 total = total + (omega * coef) * (weight * best).sum(-1)
         return total
@@ -214,7 +266,10 @@ class Risk:
         with torch.no_grad():
             for sl in agent_chunks(traj.shape[0], per_agent):
                 losses = self.pair_losses(traj[sl], centres[sl])
-                out.append(self.level_risk(losses, weight[sl], levels))
+                value = self.level_risk(losses, weight[sl], levels)
+                if self.selection_terms:
+                    value = value + self.rows(sl).selection_risk(centres[sl], levels)
+                out.append(value)
         return torch.cat(out) if out else weight.new_zeros(0)
 
 
@@ -307,17 +362,20 @@ class Objective:
 
     def __init__(self, risk: Risk, y: torch.Tensor, w: torch.Tensor, levels: Levels, c):
         self.risk, self.y, self.w = risk, y, w
+        self.levels = levels
         self.parts = [
             (omega * coef, NearestCentre(risk, name, size, y, c))
             for size, omega in levels
             if omega
-            for name, coef in risk.terms
+            for name, coef in risk.pair_terms
             if coef
         ]
 
     def value_and_grad(self, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         r = torch.zeros_like(self.w[:, 0])
         grad = torch.zeros_like(c)
+        if self.risk.selection_terms:
+            r, grad = self.risk.selection_grad(c, self.levels)
         for scale, part in self.parts:
             part.update(self.y, c)
             loss, g = part.matched(self.y, c, scale * self.w)
@@ -337,12 +395,13 @@ def expected_risk(
     weight: torch.Tensor,
     risk: str | Mapping[str, float] | Risk = "ade",
     tau: float = 0.25,
+    field: OffroadField | None = None,
 ) -> torch.Tensor:
     """The risk under q of a selection: selection [A,k,T,2], traj [A,S,T,2], weight [A,S] -> [A].
 
     For risk="ade" this is E_q[minADE_k]; with uniform weights on oracle futures it is the
     true expected minADE_k."""
-    spec = Risk.parse(risk, tau)
+    spec = Risk.parse(risk, tau).bind(field)
     if (
         selection_traj.dim() != 4
         or selection_traj.shape[0] != traj.shape[0]

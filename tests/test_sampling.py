@@ -4,7 +4,15 @@ validation. (The numba kernels against the torch path: tests/test_sampling_kerne
 import pytest
 import torch
 
-from sampling import SAMPLERS, SamplingError, Selection, expected_risk, get_sampler, options
+from sampling import (
+    SAMPLERS,
+    OffroadField,
+    SamplingError,
+    Selection,
+    expected_risk,
+    get_sampler,
+    options,
+)
 from sampling.algorithm1 import random_init, refine
 from sampling.kmedian import lloyd_weiszfeld
 from sampling.mbrm import MBRM
@@ -278,7 +286,7 @@ def test_bad_input_is_refused_clearly():
     with pytest.raises(SamplingError, match="valid samplers: uniform, categorical"):
         get_sampler("best")
     with pytest.raises(SamplingError, match="unknown risk term"):
-        get_sampler("mbrm", risk="offroad")
+        get_sampler("mbrm", risk="nosuch")
     with pytest.raises(SamplingError, match="backend must be one of auto, numba, torch, got 'gpu'"):
         get_sampler("mbrm", mode="paper", backend="gpu")
     with pytest.raises(SamplingError, match="mode='default' has no option 'steps'"):
@@ -303,11 +311,17 @@ def test_every_sampler_config_builds_a_working_sampler():
     configs = sorted(options.CONFIGS.glob("*.yaml"))
     assert len(configs) >= 7
     traj, weight = synthetic_proposals(agents=3, members=2, seed=2)
+    # A map-aware risk needs the drivable area: everything within 100 m is drivable here.
+    grid = torch.linspace(-1.0, 1.0, 40).expand(40, 40)[None] - 100.0
+    field = OffroadField(
+        grid, torch.full((1, 2), -100.0), 5.0, torch.zeros(3).long(), torch.zeros(3, 2)
+    )
     for path in configs:
         cfg = OmegaConf.load(path)
         if cfg.get("mode") == "paper":
             cfg.steps = 8
-        check_selection(instantiate(cfg)(traj, weight, 3), 3, 3)
+        extra = {"field": field} if "offroad" in (cfg.get("risk") or {}) else {}
+        check_selection(instantiate(cfg)(traj, weight, 3, **extra), 3, 3)
 
 
 def test_option_table_and_configs_agree_with_the_code_defaults():
