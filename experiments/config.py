@@ -123,11 +123,27 @@ class ProposalSweepConfig:
     base: SweepBase = field(default_factory=SweepBase)
 
 
+@dataclass
+class MapRiskConfig:
+    """MBRM (``method``) with risk {ade: 1, offroad: lambda} for each of ``lambdas``."""
+
+    name: str = "map_risk"
+    default_name: str = MISSING
+    method: str = "mbrm_map"
+    plain: str = "mbrm"  # the sampler of lambda = 0
+    ks: list[int] = setting([5, 10], ge=1, each=True)
+    lambdas: list[float] = setting([0.0, 0.25, 0.5, 1.0, 2.0, 5.0], ge=0, each=True)
+    resolution: float = setting(0.5, gt=0)  # metres per cell of the drivable-area SDF
+    margin: float = setting(50.0, ge=0)  # metres of off-road border around the drivable area
+    sigma: float = setting(0.5, gt=0)  # metres: the width of the softplus penalty
+
+
 EXPERIMENT_SCHEMAS = {
     "table1": Table1Config,
     "table2": Table2Config,
     "proposal_sweep": ProposalSweepConfig,
     "paper_sensitivity": PaperSensitivityConfig,
+    "map_risk": MapRiskConfig,
 }
 
 ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
@@ -172,6 +188,8 @@ def samplers_named(cfg: DictConfig) -> list[str]:
     experiment = cfg.experiment
     if experiment.name == "table2":
         names += list(experiment.methods)
+    if experiment.name == "map_risk":
+        names += [experiment.method, experiment.plain]
     if experiment.name == "paper_sensitivity":
         names += [experiment.solver, experiment.reference]
     if experiment.name == "proposal_sweep":

@@ -178,3 +178,27 @@ def figure2(
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def figure_map_risk(path: Path, rows: list[dict], ks: list[int]) -> None:
+    """The map-aware risk's trade-off: off-road rate against minADE_k, one point per lambda."""
+    fig, axes = plt.subplots(1, len(ks), figsize=(5 * len(ks), 4), squeeze=False)
+    for ax, k in zip(axes[0], ks):
+        sweep = sorted(
+            (r for r in rows if r["k"] == k and "lambda" in r), key=lambda r: r["lambda"]
+        )
+        ax.plot([r["minADE"] for r in sweep], [r["offroad"] for r in sweep], "-o")
+        for r in sweep:
+            ax.annotate(
+                f"λ={r['lambda']:g}",
+                (r["minADE"], r["offroad"]),
+                fontsize=7,
+                textcoords="offset points",
+                xytext=(4, 4),
+            )
+        ax.set_xlabel(f"minADE_{k} (m)")
+        ax.set_ylabel(f"off-road rate of the selected {k}")
+        ax.set_title(f"MBRM with the map-aware risk, k = {k}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

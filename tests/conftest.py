@@ -45,3 +45,32 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+TINY_DATA = (
+    "data.synthetic.preset=tiny",
+    "data.num_workers=0",
+    "data.preprocess_workers=1",
+    "data.batch_size=16",
+    "data.progress=false",
+)
+TINY_MEMBERS = (("lapred", "deterministic"), ("pgp", "deterministic"), ("lapred", "dropout"))
+
+
+@pytest.fixture(scope="session")
+def trained_root(tmp_path_factory):
+    """A paths.root holding TINY_MEMBERS (seed 0), each trained for 1 epoch on the tiny world
+    with its val and train_val proposal files: real checkpoints for the predictor and the
+    experiments that need a map (about 30 s)."""
+    from hydra import compose, initialize_config_dir
+
+    import train
+
+    root = tmp_path_factory.mktemp("trained")
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    for model, variant in TINY_MEMBERS:
+        overrides = [f"paths.root={root}", *TINY_DATA, f"model={model}", f"variant={variant}"]
+        overrides += ["seed=0", "model.max_epochs=1", "trainer.enable_progress_bar=false"]
+        with initialize_config_dir(config_dir=str(configs), version_base="1.3"):
+            train.train_member(compose("train", overrides=overrides))
+    return root

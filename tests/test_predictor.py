@@ -18,25 +18,19 @@ from hydra import compose, initialize_config_dir
 
 import evaluate
 import predict
-import train
 from common.entry import error_line
 from common.errors import MbrmError
 from data.targets import load_targets
 from ensemble.pool import pool
 from ensemble.predictor import EnsemblePredictor
 from ensemble.proposals import load_proposals
+from tests.conftest import TINY_DATA, TINY_MEMBERS
 from tests.helpers import REPO, run_cli
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-DATA = [
-    "data.synthetic.preset=tiny",
-    "data.num_workers=0",
-    "data.preprocess_workers=1",
-    "data.batch_size=16",
-    "data.progress=false",
-]
-MEMBERS = [("lapred", "deterministic"), ("pgp", "deterministic"), ("lapred", "dropout")]
+DATA = list(TINY_DATA)
+MEMBERS = list(TINY_MEMBERS)
 ENSEMBLE = {
     "name": "tiny",
     "members": [{"model": m, "variant": v, "seeds": [0]} for m, v in MEMBERS],
@@ -55,20 +49,8 @@ def _compose(name: str, root, *overrides: str):
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("predictor")
-    for model, variant in MEMBERS:
-        cfg = _compose(
-            "train",
-            root,
-            f"model={model}",
-            f"variant={variant}",
-            "seed=0",
-            "model.max_epochs=1",
-            "trainer.enable_progress_bar=false",
-        )
-        train.train_member(cfg)
-    return root
+def root(trained_root):
+    return trained_root
 
 
 @pytest.fixture(scope="module")
