@@ -147,6 +147,13 @@ def collect(root: Path, repeats: int, sampler_repeats: int, quick: bool) -> dict
         results["evaluate"] = {
             "skipped": f"no trained 4x_mixed members under {root} (run make demo first)"
         }
+    if members.exists():
+        print("== EnsemblePredictor latency (4x_mixed + MBRM, in memory)", flush=True)
+        results["predictor"] = run_module(
+            "bench.bench_predictor", root=str(root), repeats=2 if quick else 5
+        )
+    else:
+        results["predictor"] = {"skipped": results["evaluate"]["skipped"]}
     return results
 
 
@@ -244,6 +251,30 @@ def render(results: dict) -> str:
             f"{e['seconds_median']:.1f} s wall (median of {e['repeats']}: "
             f"{', '.join(f'{x:.1f}' for x in e['seconds'])}), peak RSS {e['peak_rss_mib']:.0f} MiB."
         )
+    lines += [
+        "",
+        "## The ensemble as one predictor (EnsemblePredictor, 4x_mixed, MBRM default)",
+        "",
+    ]
+    p = results.get("predictor", {"skipped": "not measured"})
+    if "skipped" in p:
+        lines.append(f"Skipped: {p['skipped']}.")
+    else:
+        lines += [
+            f"{p['members']} members, {p['proposals']} pooled proposals, k = 10, "
+            f"{p['threads']} torch thread; per batch of val targets, medians of "
+            f"{p['rows'][0]['repeats']} calls after a warm-up (`python bench/bench_predictor.py`).",
+            "",
+            "| device | batch | members' forward ms | pooling ms | MBRM ms | total ms | MBRM / forward |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for r in p["rows"]:
+            lines.append(
+                f"| {r['device']} | {r['batch']} | {r['members_ms']:.1f} | {r['pool_ms']:.2f} | "
+                f"{r['sampler_ms']:.1f} | {r['total_ms']:.1f} | "
+                f"{100 * r['sampler_over_members']:.1f}% |"
+            )
+        lines += ["", "- target: MBRM adds <= 10% to the members' forward time at batch 64 on CPU"]
     return "\n".join(lines) + "\n"
 
 
