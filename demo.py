@@ -132,7 +132,7 @@ def train_lane(members: list[list[str]]) -> None:
     """What ``train.py <overrides>`` does, for each member of the lane, in this process."""
     from hydra import compose, initialize_config_dir
 
-    from cli import one_line_errors
+    from common.entry import one_line_errors
     from train import train_member
 
     configs = str(Path(__file__).resolve().parent / "configs")
@@ -185,7 +185,7 @@ def main() -> None:
         member_lanes(root, args.seeds, args.decoder),
     )
     timings["members report"] = run(
-        "Members: quality and disagreement", "-m", "ensemble.member_report", "--root", str(root)
+        "Members: quality and disagreement", "-m", "experiments.member_report", "--root", str(root)
     )
     results = root / "results"
     evaluate(

@@ -1,15 +1,10 @@
 """Decoding a cached record into a torch-geometric ``HeteroData`` sample.
 
-Node types: ``agent`` (surrounding agents), ``lane`` (lane-graph segments),
-``vector`` (5-point lane vectors); edge types ``(lane, successor, lane)``,
-``(lane, proximal, lane)``, ``(agent, near, lane)``. Per-target tensors
-(history, gt, pose, candidates) are graph-level attributes with a leading
-dimension of 1, so PyG's ``Batch`` stacks them; PyG also offsets every
-``edge_index`` by the node counts of the samples before it.
-
-Lane poses come from the map's ``MapTable``: moved into the agent frame here, so
-a sample stores only segment ids. Lane vectors are cut from those poses, 5 at a
-time, and labelled per future step with the vector nearest the ground truth.
+Node types ``agent``, ``lane`` (lane-graph segments), ``vector`` (5-point lane vectors); edge
+types ``(lane, successor, lane)``, ``(lane, proximal, lane)``, ``(agent, near, lane)``.
+Per-target tensors (history, gt, pose, candidates) are graph-level attributes with a leading
+dimension of 1. Lane poses come from the map's ``MapTable``, moved into the agent frame here;
+vectors are labelled per future step with the one nearest the ground truth.
 """
 
 from __future__ import annotations
@@ -30,7 +25,8 @@ from data.batch import (
     VECTOR_FEATURES,
     VECTOR_POINTS,
 )
-from data.features import SampleSettings, local_lane_poses
+from data.config import SampleSettings
+from data.features import local_lane_poses
 from data.lane_graph import MapTable
 
 SUCCESSOR = ("lane", "successor", "lane")
@@ -90,7 +86,7 @@ def _precache(store) -> None:
 def record_to_hetero(rec: dict, table: MapTable, settings: SampleSettings) -> HeteroData:
     pose = rec["pose"].astype(np.float64)
     ids = rec["lane_ids"].astype(np.int64)
-    xy, yaw, valid = local_lane_poses(table, ids, pose[:2], float(pose[2]), settings.extent)
+    xy, yaw, valid = local_lane_poses(table, ids, pose, settings.extent)
     lanes = np.zeros((len(ids), xy.shape[1], LANE_FEATURES), np.float32)
     lanes[..., 0:2] = xy
     lanes[..., 2] = yaw

@@ -35,7 +35,7 @@ import torch
 
 from ensemble.errors import EnsembleError
 from ensemble.proposals import load_proposals
-from ensemble.targets import load_targets
+from data.targets import load_targets
 from metrics import min_ade
 from metrics.ranking import devkit_mode_order
 

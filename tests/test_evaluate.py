@@ -11,9 +11,12 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 import evaluate
-from ensemble.errors import EnsembleError, MissingMemberError, ProposalFileError, ResultsExistError
-from ensemble.fabricate import fabricate_world
-from ensemble.tables import ROW_KEYS
+from common.errors import MbrmError, UsageError
+from data.errors import DataError
+from ensemble.errors import EnsembleError, MissingMemberError, ProposalFileError
+from experiments.errors import ExperimentError, ResultsExistError
+from experiments.tables import ROW_KEYS
+from tests.fixtures.ensemble import fabricate_world
 
 REPO = Path(__file__).resolve().parents[1]
 # Small but complete: every code path of Table I, a fraction of the sampler cost.
@@ -68,6 +71,9 @@ def test_table1_writes_the_documented_tables(world):
         for family in ("lapred", "laformer", "pgp"):
             assert by[("topk", family, k)]["seeds"] == [0, 1, 2, 3]
             assert by[("topk", family, k)]["minADE_std"] >= 0
+            best = by[("topk (best seed)", family, k)]
+            assert best["seed"] in (0, 1, 2, 3)
+            assert best["minADE"] <= by[("topk", family, k)]["minADE"] + 1e-9
         assert by[("oracle", "true distribution", k)]["true_minADE"] is not None
         assert float(results["nms_threshold"][str(k)]) in (1.0, 3.0)
         tried = results["nms_tuning"]["minADE"][f"k={k}"]  # threshold -> train_val minADE_k
@@ -118,14 +124,46 @@ def test_table2_compositions(world):
             root,
             *CHEAP,
             "experiment=table2",
-            "experiment.method=topk",
+            "experiment.methods=[topk,mbrm]",
             "experiment.compositions=[1x_mixed,3x_pgp,dropout_pgp,4x_mixed]",
         )
     )
     rows = json.loads((final / "results.json").read_text())["rows"]
     proposals = {r["ensemble"]: r["proposals"] for r in rows}
     assert proposals == {"1x_mixed": 30, "3x_pgp": 30, "dropout_pgp": 30, "4x_mixed": 120}
-    assert len(rows) == 4 * 3
+    assert len(rows) == 4 * 2 * 3
+    assert {r["method"] for r in rows} == {"topk", "mbrm"}
+
+
+def test_table2_and_sweep_default_to_both_mbrm_solvers():
+    """The paper's "ours" is Algorithm 1: Table II and Fig. 2 run it beside our solver."""
+    for experiment, key in (("table2", "methods"), ("proposal_sweep", "methods")):
+        cfg = make_cfg(Path("unused"), f"experiment={experiment}")
+        assert {"mbrm_paper", "mbrm"} <= set(cfg.experiment[key])
+
+
+def test_paper_sensitivity_grid(world):
+    root, _ = world
+    final = evaluate.run(
+        make_cfg(
+            root,
+            *CHEAP,
+            "ensemble=1x_mixed",
+            "experiment=paper_sensitivity",
+            "experiment.steps=[4,8]",
+            "k=[1,5]",
+        )
+    )
+    rows = json.loads((final / "results.json").read_text())["rows"]
+    paper = [r for r in rows if r["method"].startswith("mbrm_paper")]
+    assert len(paper) == 2 * 2 * 2 * 2  # steps x lr x init x k
+    assert {(r["steps"], r["lr"], r["init"]) for r in paper} == {
+        (s, lr, i) for s in (4, 8) for lr in (0.1, 0.5) for i in ("proposals", "gaussian")
+    }
+    reference = [r for r in rows if r["method"] == "mbrm"]
+    assert [r["k"] for r in reference] == [1, 5]
+    for r in rows:
+        assert r["seconds"] >= 0 and r["q_risk"] > 0 and r["minADE"] > 0 and r["minFDE"] > 0
 
 
 def test_proposal_sweep_says_when_fewer_seeds_exist(world):
@@ -148,7 +186,7 @@ def test_proposal_sweep_says_when_fewer_seeds_exist(world):
 
 def test_bad_inputs_are_clear_errors(world, tmp_path):
     root, made = world
-    with pytest.raises(EnsembleError, match="unknown sampler 'bogus'.*valid: .*topk"):
+    with pytest.raises(UsageError, match="unknown sampler 'bogus'.*valid: .*topk"):
         evaluate.run(make_cfg(root, *CHEAP, "name=bad", "samplers=[topk,bogus]"))
     with pytest.raises(
         MissingMemberError, match="python train.py model=lapred variant=dropout seed=7"
@@ -178,8 +216,24 @@ def test_bad_inputs_are_clear_errors(world, tmp_path):
     blocked = tmp_path / "blocked"
     blocked.mkdir()
     (blocked / "results").write_text("not a folder")
-    with pytest.raises(EnsembleError, match="cannot write results"):
+    with pytest.raises(ExperimentError, match="cannot write results"):
         evaluate.run(make_cfg(blocked, *CHEAP))
+    # Settings out of range or of the wrong kind, before any work.
+    for override, phrase in [
+        ("k=[0,5]", r"k=\[0, 5\]: 0 must be >= 1"),
+        ("miss_threshold=0", "miss_threshold=0 must be > 0"),
+        ("nms_threshold=-1", "nms_threshold=-1 is not auto or a number > 0"),
+        ("tune_max_agents=0", "tune_max_agents=0 must be >= 1"),
+    ]:
+        with pytest.raises(MbrmError, match=phrase):
+            evaluate.run(make_cfg(root, *CHEAP, "name=bad", override))
+    with pytest.raises(MbrmError, match="experiment.max_members_per_family=0 must be >= 1"):
+        evaluate.run(
+            make_cfg(
+                root, *CHEAP, "experiment=proposal_sweep", "experiment.max_members_per_family=0"
+            )
+        )
+    assert not (root / "results" / "bad").exists()
 
 
 def test_nan_member_is_refused_with_member_and_token(tmp_path):
@@ -210,7 +264,7 @@ def test_read_only_results_folder(world, tmp_path):
     (root / "results").mkdir(parents=True)
     os.chmod(root / "results", 0o555)
     try:
-        with pytest.raises(EnsembleError, match="cannot write results"):
+        with pytest.raises(ExperimentError, match="cannot write results"):
             evaluate.run(make_cfg(root, *CHEAP))
     finally:
         os.chmod(root / "results", 0o755)
@@ -231,8 +285,8 @@ def _one_error_line(done: subprocess.CompletedProcess) -> str:
     assert "Traceback" not in done.stderr
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert len(lines) == 1, done.stderr
-    assert lines[0].startswith("error: ")
-    return lines[0]
+    assert lines[0].startswith("evaluate.py: error: ")
+    return lines[0].removeprefix("evaluate.py: ")
 
 
 def test_cli_prints_one_line_and_exits_nonzero(tmp_path):
@@ -252,5 +306,5 @@ def test_corrupted_targets_file_is_refused(tmp_path):
     data[len(data) // 2] ^= 0x01
     path.write_bytes(bytes(data))
     cfg = make_cfg(tmp_path, *CHEAP, "ensemble.members=[{model: pgp, seeds: [0]}]")
-    with pytest.raises(EnsembleError, match="corrupted targets file"):
+    with pytest.raises(DataError, match="corrupted targets file"):
         evaluate.run(cfg)

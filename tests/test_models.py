@@ -12,7 +12,7 @@ import torch
 from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
 
-from data.batch import FUTURE_STEPS, random_batch
+from data.batch import FUTURE_STEPS
 from models.base import DECODERS, MemberModule
 from models.baselines import ConstantVelocity
 from models.errors import ModelError, NonFiniteLossError
@@ -23,6 +23,7 @@ from models.lapred_path import LaPredPathMember
 from models.layers import batched_kmeans, cluster_means
 from models.pgp import PGPMember, TraversalAttention, out_edge_table, traverse, ward_ranks
 from models.pgp_path import PGPPathMember
+from tests.fixtures.batch import random_batch
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "model"
 

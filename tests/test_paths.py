@@ -7,7 +7,7 @@ import math
 
 import torch
 
-from data.batch import FUTURE_STEPS, random_batch
+from data.batch import FUTURE_STEPS
 from models.laformer_path import (
     EVENT_FEATURES,
     LAformerPathMember,
@@ -29,6 +29,7 @@ from models.paths import (
     straight_path,
 )
 from models.pgp_path import PGPPathMember
+from tests.fixtures.batch import random_batch
 
 STEPS = torch.arange(1, FUTURE_STEPS + 1) * 0.5
 PATH_MEMBERS = {

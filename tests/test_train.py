@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
 import yaml
 from hydra import compose, initialize_config_dir
 
+import train  # registers the config schema that configs/train.yaml names
+from common.errors import UsageError
 from ensemble.proposals import load_proposals
 from tests.helpers import REPO, run_cli
 
@@ -34,9 +38,7 @@ def root(tmp_path_factory):
 
 
 def _train(root, *overrides):
-    from train import train_member
-
-    return train_member(compose_train(root, *overrides))
+    return train.train_member(compose_train(root, *overrides))
 
 
 @pytest.mark.parametrize("family", ["lapred", "pgp", "laformer", "cv"])
@@ -102,7 +104,7 @@ def test_path_ablation_is_a_member_of_its_own_that_says_so(tmp_path):
     checkpoint = torch.load(member / "checkpoints" / "best.ckpt", weights_only=True)
     assert checkpoint["hyper_parameters"]["decoder"] == "path"
     # The same member with the default decoder is another config, not silently reused.
-    from cli import UsageError
+    from common.errors import UsageError
 
     with pytest.raises(UsageError, match="model.decoder"):
         _train(tmp_path, "model=laformer", "seed=0")
@@ -129,13 +131,14 @@ def test_complete_member_is_skipped(root, capsys):
 
 
 def test_member_trained_with_another_config_is_refused_not_reused(tmp_path):
-    from cli import UsageError
-
     member = _train(tmp_path, "model=cv", "seed=0")
     stamp = (member / "member.yaml").stat().st_mtime_ns
     with pytest.raises(UsageError, match=r"another config \(model.max_epochs differ\)"):
         _train(tmp_path, "model=cv", "seed=0", "model.max_epochs=2")
     assert (member / "member.yaml").stat().st_mtime_ns == stamp  # nothing lost
+    with pytest.raises(UsageError, match="bad trainer setting"):  # force, but a bad start
+        _train(tmp_path, "model=cv", "seed=0", "force=true", "trainer.devices=abc")
+    assert (member / "member.yaml").stat().st_mtime_ns == stamp  # the old member is kept
     _train(tmp_path, "model=cv", "seed=0", "model.max_epochs=2", "force=true")
     assert (member / "member.yaml").stat().st_mtime_ns != stamp
 
@@ -196,14 +199,36 @@ def test_checkpoints_load_without_pickle(root):
         (["model=lapred"], "seed is required"),
         (["model=transformer9000", "seed=0"], "lapred"),
         (["model=lapred", "variant=bayesian", "seed=0"], "dropout"),
-        (["model=lapred", "seed=-1"], "non-negative"),
+        (["model=lapred", "seed=-1"], "seed=-1 must be >= 0"),
+        (["model=lapred", "seed=0", "data.batch_size=0"], "data.batch_size=0 must be >= 1"),
     ],
 )
 def test_bad_arguments_get_one_clear_line(tmp_path, args, expected):
     result = run_cli("train.py", f"paths.root={tmp_path}", *args)
-    assert result.returncode != 0
-    assert expected in result.stderr
+    assert result.returncode == 2
+    assert expected in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert "Traceback" not in result.stderr
+    assert not (tmp_path / "members").exists()  # refused before any work
+
+
+@pytest.mark.parametrize(
+    "override, expected",
+    [
+        ("data.num_workers=-1", "data.num_workers=-1 must be >= 0"),
+        ("data.flip_prob=1.5", "data.flip_prob=1.5 must be >= 0 and <= 1"),
+        ("data.sample.lane_resolution=0", "data.sample.lane_resolution=0 must be > 0"),
+        ("variant.passes=0", "variant.passes=0 must be >= 1"),
+        ("model.module.num_modes=0", "model.module.num_modes=0 must be >= 1"),
+        ("threads=0", "threads=0 must be >= 1"),
+        ("trainer.log_every_n_steps=0", "trainer.log_every_n_steps=0 must be >= 1"),
+        ("predict_splits=[val,test]", "'test' is not one of train, train_val, val"),
+    ],
+)
+def test_settings_out_of_range_are_refused_by_name(tmp_path, override, expected):
+    """Range checks on the composed config, in process (the CLI prints the same line)."""
+    with pytest.raises(UsageError, match=re.escape(expected)):
+        _train(tmp_path, "model=lapred", "seed=0", override)
+    assert not (tmp_path / "members").exists()
 
 
 @pytest.mark.slow
@@ -250,6 +275,29 @@ def test_multirun_through_the_submitit_launcher(tmp_path):
         member = tmp_path / "members" / "cv" / "deterministic" / f"seed={seed}"
         assert load_proposals(member / "proposals" / "val.npz").traj.shape[-1] == 2
     assert list((tmp_path / "sweep" / ".submitit").glob("*/*_result.pkl"))  # submitit ran them
+
+
+def test_progress_off_a_terminal_is_a_few_lines(root, capsys):
+    """Under pytest stderr is no terminal: Lightning's bar gives way to LogLines (a line per
+    epoch and at most one per LOG_INTERVAL_S); the proposal bars draw a few times each."""
+    _train(root, "model=cv", "seed=7", "trainer.enable_progress_bar=true")
+    captured = capsys.readouterr()
+    lines = [line for line in captured.out.splitlines() if line.startswith("epoch ")]
+    assert lines and lines[-1].startswith("epoch 1/1: done")
+    assert (captured.out + captured.err).count("\r") <= 8  # 2 splits: draw, close, clear
+
+
+def test_tqdm_bars_are_throttled_off_a_terminal():
+    import io
+
+    from common.progress import LOG_INTERVAL_S, progress_bar
+
+    stream = io.StringIO()  # not a terminal
+    with progress_bar(range(10_000), file=stream) as bar:
+        assert bar.mininterval == LOG_INTERVAL_S
+        for _ in bar:
+            pass
+    assert stream.getvalue().count("\r") <= 3  # first draw, (maybe one refresh), the last
 
 
 def test_demo_trains_every_member_once_in_two_lanes(tmp_path):
