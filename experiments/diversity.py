@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from data.targets import load_targets
 from ensemble.errors import EnsembleError
 from ensemble.proposals import load_proposals
-from data.targets import load_targets
 from metrics import min_ade
 from metrics.ranking import devkit_mode_order
 
