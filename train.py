@@ -149,8 +149,11 @@ def config_changes(member_dir: Path, cfg: DictConfig) -> list[str]:
 def check_config(cfg: DictConfig) -> None:
     """Types and ranges of every setting (TrainConfig, ModelConfig, ModuleConfig), one line."""
     check_settings(cfg, TrainConfig)
-    typed(cfg.model, ModelConfig, "model.")
-    typed(cfg.model.module, ModuleConfig, "model.module.")
+    # Resolved first: the model's own interpolations (max_epochs per decoder) refer to the
+    # root config, which a node merged on its own no longer sees.
+    model = OmegaConf.create(OmegaConf.to_container(cfg.model, resolve=True))
+    typed(model, ModelConfig, "model.")
+    typed(model.module, ModuleConfig, "model.module.")
     if cfg.variant.name == "deterministic" and cfg.variant.passes != 1:
         raise SettingError(
             "a deterministic member predicts one pass: set variant=dropout for MC-dropout passes"
@@ -257,6 +260,7 @@ def train_member(cfg: DictConfig) -> Path:
             "member": {
                 "model": cfg.model.name,
                 "decoder": cfg.model.get("decoder"),
+                "class": f"{type(model).__module__}.{type(model).__qualname__}",
                 "variant": cfg.variant.name,
                 "seed": cfg.seed,
             },

@@ -22,7 +22,7 @@ class MemberCheckpoint:
 
     spec: MemberSpec
     directory: Path
-    target: str  # the LightningModule class (config.model.module._target_)
+    target: str  # the LightningModule class (member.class in member.yaml)
     passes: int  # forward passes at prediction (MC dropout: P > 1)
     modes: int | None  # proposals per pass (None: the config does not say)
     data_hash: str
@@ -53,9 +53,13 @@ def read_member(directory: str | Path, spec: MemberSpec | None = None) -> Member
         record = yaml.safe_load(path.read_text()) or {}
         member, config = record["member"], record["config"]
         found = MemberSpec(str(member["model"]), str(member["variant"]), int(member["seed"]))
-        target = str(config["model"]["module"]["_target_"])
+        module = config["model"]["module"]
+        # The class train.py built (a family's build() picks it by decoder); older member
+        # files name only the config's target, which was the class itself.
+        target = str(member.get("class") or module["_target_"])
         passes = int(config["variant"]["passes"])
-        modes = config["model"]["module"].get("num_modes")
+        options = module.get(member.get("decoder") or "", module)  # the decoder's block
+        modes = options.get("num_modes", module.get("num_modes"))
         data_hash, sha = str(record["data_hash"]), str(record["checkpoint_sha256"])
     except (yaml.YAMLError, KeyError, TypeError, ValueError) as error:
         raise MissingMemberError(

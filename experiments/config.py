@@ -138,12 +138,26 @@ class MapRiskConfig:
     sigma: float = setting(0.5, gt=0)  # metres: the width of the softplus penalty
 
 
+@dataclass
+class PgpAggregatorConfig:
+    """PGP's members re-predicted with each of ``aggregators``, alone and pooled."""
+
+    name: str = "pgp_aggregator"
+    default_name: str = MISSING
+    family: str = "pgp"
+    aggregators: list[str] = setting(["kmeans", "mbrm"], choices=("kmeans", "mbrm"), each=True)
+    ks: list[int] = setting([5, 10], ge=1, each=True)
+    member_method: str = "topk"
+    ensemble_method: str = "mbrm"
+
+
 EXPERIMENT_SCHEMAS = {
     "table1": Table1Config,
     "table2": Table2Config,
     "proposal_sweep": ProposalSweepConfig,
     "paper_sensitivity": PaperSensitivityConfig,
     "map_risk": MapRiskConfig,
+    "pgp_aggregator": PgpAggregatorConfig,
 }
 
 ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
@@ -190,6 +204,8 @@ def samplers_named(cfg: DictConfig) -> list[str]:
         names += list(experiment.methods)
     if experiment.name == "map_risk":
         names += [experiment.method, experiment.plain]
+    if experiment.name == "pgp_aggregator":
+        names += [experiment.member_method, experiment.ensemble_method]
     if experiment.name == "paper_sensitivity":
         names += [experiment.solver, experiment.reference]
     if experiment.name == "proposal_sweep":

@@ -23,19 +23,17 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
 import re
-import shutil
-import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from common.entry import one_line_errors
 from data.targets import load_targets
-from ensemble.errors import EnsembleError
 from ensemble.proposals import load_proposals
+from experiments.errors import ExperimentError
+from experiments.results import write_folder
 from metrics import min_ade
 from metrics.ranking import devkit_mode_order
 
@@ -84,7 +82,7 @@ def build_report(root: str | Path, split: str = "val", variant: str = "determini
     root = Path(root)
     found = find_members(root, split, variant)
     if len({family for family, _, _ in found}) < 2:
-        raise EnsembleError(
+        raise ExperimentError(
             f"diversity: fewer than two families with {split} proposals under "
             f"{root}/members/<{'|'.join(FAMILIES)}>/{variant}/; train members first "
             "(python train.py -m model=lapred,laformer,pgp seed=0,1)"
@@ -96,7 +94,7 @@ def build_report(root: str | Path, split: str = "val", variant: str = "determini
         if targets is None:
             targets = load_targets(root, proposals.meta["data_hash"], split)
         if list(proposals.tokens) != list(targets.tokens):
-            raise EnsembleError(f"{path}: proposal tokens differ from the {split} targets")
+            raise ExperimentError(f"{path}: proposal tokens differ from the {split} targets")
         pred = torch.from_numpy(proposals.traj[:, 0]).double()
         prob = torch.from_numpy(proposals.prob[:, 0]).double()
         error = min_ade(pred, prob, torch.from_numpy(targets.gt).double(), K).numpy()
@@ -178,27 +176,15 @@ def markdown(report: dict) -> str:
 
 def write(root: str | Path, report: dict) -> Path:
     """results/diversity/{results.json, table.md}, written under a temp name and renamed."""
-    results = Path(root) / "results"
-    results.mkdir(parents=True, exist_ok=True)
-    out = results / "diversity"
-    tmp = Path(tempfile.mkdtemp(prefix=".diversity.tmp-", dir=results))
-    try:
-        (tmp / "results.json").write_text(json.dumps(report, indent=2))
-        (tmp / "table.md").write_text(markdown(report))
-        old = None
-        if out.exists():
-            old = results / f".diversity.old-{os.getpid()}"
-            os.replace(out, old)
-        os.replace(tmp, out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
+
+    def files(folder: Path) -> None:
+        (folder / "results.json").write_text(json.dumps(report, indent=2))
+        (folder / "table.md").write_text(markdown(report))
+
+    return write_folder(Path(root) / "results", "diversity", files)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.diversity", description=__doc__.splitlines()[0]
     )
@@ -206,16 +192,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", default="val")
     parser.add_argument("--variant", default="deterministic")
     args = parser.parse_args(argv)
-    try:
+    with one_line_errors("experiments.diversity"):
         report = build_report(args.root, args.split, args.variant)
         out = write(args.root, report)
-    except (EnsembleError, OSError) as error:
-        print(f"diversity: error: {error}", file=sys.stderr)
-        return 2
     print(markdown(report))
     print(f"written to {out}/")
-    return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

@@ -21,6 +21,7 @@ import torch
 from common.entry import one_line_errors
 from data.targets import load_targets
 from ensemble.members import MemberSpec, available_seeds, load_members
+from experiments import diversity
 from experiments.errors import ExperimentError
 from experiments.results import write_folder
 from metrics import min_ade, min_fde, miss_rate, offroad_rate
@@ -157,8 +158,12 @@ def main() -> None:
     with one_line_errors("experiments.member_report"):
         report = build_report(args.root, args.split)
         out = write(args.root, report)
+        spread = diversity.build_report(args.root, args.split)
+        spread_out = diversity.write(args.root, spread)
     print(markdown(report))
-    print(f"written to {out}/")
+    print(f"written to {out}/\n")
+    print(diversity.markdown(spread))
+    print(f"written to {spread_out}/")
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch_geometric.utils import to_dense_batch
 
-from data.batch import FUTURE_STEPS, HISTORY_STEPS, SceneBatch
+from data.batch import FUTURE_STEPS, HISTORY_STEPS, VECTOR_POINTS, SceneBatch
 from models.base import MemberModule, MemberOutput, build_member
 from models.layers import (
     MLP,
@@ -83,6 +83,22 @@ class VectorEncoder(nn.Module):
         return torch.relu(self.own(h) + self.pooled(h.amax(1, keepdim=True))).amax(1)
 
 
+class FlatVectorEncoder(nn.Module):
+    """A lane vector's fixed points, concatenated, through a two-layer MLP: the receptive
+    field of VectorNet's point-level subgraph in one matrix product per layer. Lane vectors
+    are most of the member's inputs (~150 a target); per-point layers multiply every
+    elementwise operation by the number of points, and cost half the training step."""
+
+    def __init__(self, in_dim: int, points: int, hidden: int):
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(in_dim * points, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [N, L, F] -> [N, hidden]
+        return self.mlp(x.flatten(1))
+
+
 def vectors_in_reach(batch: SceneBatch, behind: float, side: float) -> torch.Tensor:
     """[Nv] bool: lane vectors whose centre is at most `behind` metres behind the target
     and `side` metres to either side: the ground truth never ends up on the others (the
@@ -100,7 +116,7 @@ class SceneEncoder(nn.Module):
         D = hidden
         self.agent_enc = PolylineEncoder(6, D)
         self.agent_type = nn.Embedding(3, D)
-        self.lane_enc = VectorEncoder(7, D)
+        self.lane_enc = FlatVectorEncoder(7, VECTOR_POINTS, D)
         self.drop = maybe_dropout(dropout)
         self.agent_to_lane = CrossAttention(D, dropout)
         self.lane_to_agent = CrossAttention(D, dropout)

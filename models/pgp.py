@@ -14,6 +14,12 @@ Ward's merging order, scores 1 / rank) or the cluster sizes (``size``). Training
 PGP's: minADE_K of the cluster means plus the policy's behaviour-cloning NLL of the
 ground-truth traversal.
 
+``aggregator=mbrm`` replaces the k-means at inference (validation, test, prediction) by
+the project's default MBRM solver on the same samples with uniform weights: the K modes
+minimising the samples' expected minADE, each with the share of samples in its cell as its
+probability. Training always clusters with k-means (its loss reads the cluster means), so
+the aggregator is an inference-time switch of a trained member.
+
 The lane-path decoder of earlier versions is the ablation ``decoder=path``
 (models.pgp_path).
 """
@@ -46,6 +52,7 @@ from models.layers import (
 
 GOAL = 0  # column of the goal ("stop here") option in the policy table
 PROBABILITIES = ("rank", "size")
+AGGREGATORS = ("kmeans", "mbrm")  # samples -> K modes at inference
 MIN_MASS = 1e-4  # probability floor: ensembles read zero weight as padding
 
 
@@ -341,6 +348,7 @@ class PGPMember(MemberModule):
         kmeans_iters: int = 10,
         kmeans_stride: int = 3,
         probabilities: str = "rank",
+        aggregator: str = "kmeans",
         w_modes: float = 1.0,
         w_policy: float = 0.5,
         eval_seed: int = 0,
@@ -355,6 +363,12 @@ class PGPMember(MemberModule):
         if probabilities not in PROBABILITIES:
             raise ModelError(
                 f"PGPMember: probabilities={probabilities!r} is not one of {PROBABILITIES}"
+            )
+        if aggregator not in AGGREGATORS:
+            raise ModelError(
+                f"model.aggregator={aggregator!r} is not a PGP aggregator: use one of "
+                f"{', '.join(AGGREGATORS)} (kmeans: PGP's own clustering, mbrm: the MBRM "
+                "solver on the decoded samples)"
             )
         D = hidden
         self.graph = GraphEncoder(D, gat_layers, lane_stride, dropout)
@@ -418,6 +432,9 @@ class PGPMember(MemberModule):
         z = torch.randn(B * S, h.latent_dim, generator=generator, device=target.device)
         samples = self._decode(target, context, inverse, z).view(B, S, T * 2)
 
+        if h.get("aggregator", "kmeans") == "mbrm" and not self.training:
+            traj, prob = self._mbrm_modes(samples.view(B, S, T, 2))
+            return PGPOutput(traj=traj, prob=prob, edge_log_prob=log_prob, edge_dest=dest)
         K = self.num_modes
         coarse = samples.detach().view(B, S, T, 2)[:, :, h.kmeans_stride - 1 :: h.kmeans_stride]
         assign, size, centres = batched_kmeans(coarse.flatten(2), K, h.kmeans_iters)
@@ -440,6 +457,18 @@ class PGPMember(MemberModule):
             edge_log_prob=log_prob,
             edge_dest=dest,
         )
+
+    def _mbrm_modes(self, samples: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """K modes of the samples [B, S, T, 2] (equal weights) by the default MBRM solver:
+        (traj [B, K, T, 2], prob [B, K]), most probable first."""
+        from sampling import get_sampler  # only members switched to mbrm pay for its import
+
+        if getattr(self, "_mbrm", None) is None:
+            self._mbrm = get_sampler("mbrm", seed=self.hparams.eval_seed)
+        weight = torch.full(samples.shape[:2], 1.0 / samples.shape[1], dtype=samples.dtype)
+        selection = self._mbrm(samples.detach(), weight.to(samples.device), self.num_modes)
+        prob = selection.prob.to(samples.dtype).clamp_min(MIN_MASS)
+        return selection.traj.to(samples.dtype), prob / prob.sum(1, keepdim=True)
 
     def losses(self, batch: SceneBatch, out: PGPOutput) -> dict[str, torch.Tensor]:
         # minADE_K of the cluster means, in metres (PGP's L2 ADE).

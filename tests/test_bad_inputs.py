@@ -247,6 +247,11 @@ def train_bad_value_type(env: Env) -> Setup:
     return Setup([*args, f"paths.root={env.tmp}"], [env.world])
 
 
+def train_unknown_aggregator(env: Env) -> Setup:
+    args = [*TRAIN, f"data.dataroot={env.world}", "model=pgp", "model.aggregator=nosuch"]
+    return Setup([*args, "seed=0", f"paths.root={env.tmp}"], [env.world])
+
+
 def train_sweep_unknown_model(env: Env) -> Setup:
     args = [TRAIN[0], "-m", *TRAIN[1:], "model=cv,nosuch", "seed=0", f"paths.root={env.tmp}"]
     return Setup(args, [])
@@ -282,6 +287,11 @@ def eval_on(env: Env, root: Path, *extra: str) -> list[str]:
 
 def eval_unknown_ensemble(env: Env) -> Setup:
     return Setup(eval_on(env, env.members, "ensemble=9x_magic"), [env.members])
+
+
+def eval_unknown_aggregator(env: Env) -> Setup:
+    args = ("experiment=pgp_aggregator", "experiment.aggregators=[kmeans,nosuch]")
+    return Setup(eval_on(env, env.members, *args), [env.members])
 
 
 def eval_unknown_experiment(env: Env) -> Setup:
@@ -465,6 +475,11 @@ CASES = [
         marks=pytest.mark.slow,
     ),
     pytest.param(
+        train_unknown_aggregator,
+        ["model.aggregator='nosuch'", "kmeans, mbrm"],
+        id="train-aggregator",
+    ),
+    pytest.param(
         train_bad_value_type,
         ["data.shard_size='abc' is not an integer", "data.shard_size override"],
         id="train-bad-value",
@@ -486,6 +501,9 @@ CASES = [
     ),
     pytest.param(
         eval_unknown_experiment, ["unknown experiment 'table9'", "table1"], id="eval-experiment"
+    ),
+    pytest.param(
+        eval_unknown_aggregator, ["experiment.aggregators", "nosuch"], id="eval-aggregator"
     ),
     pytest.param(eval_unknown_sampler, ["unknown sampler 'bogus'", "mbrm"], id="eval-sampler"),
     pytest.param(eval_malformed_override, ["malformed override", "k=[1,5]"], id="eval-malformed"),

@@ -94,18 +94,20 @@ def test_families_differ_more_than_seeds(world):
 
 
 def test_cli_writes_results_and_table_atomically(world, capsys):
-    assert main(["--root", str(world)]) == 0
+    main(["--root", str(world)])
     out = world / "results" / "diversity"
     report = json.loads((out / "results.json").read_text())
     assert report["name"] == "diversity" and report["best_on_average"] == "lapred"
     assert "across families" in (out / "table.md").read_text()
     assert "Pearson correlation" in capsys.readouterr().out
-    assert main(["--root", str(world)]) == 0  # replaces the folder, leaves no temp ones
+    main(["--root", str(world)])  # replaces the folder, leaves no temp ones
     assert sorted(p.name for p in (world / "results").iterdir()) == ["diversity"]
 
 
 def test_cli_without_two_families_is_one_line(tmp_path, capsys):
-    assert main(["--root", str(tmp_path)]) == 2
+    with pytest.raises(SystemExit) as exited:
+        main(["--root", str(tmp_path)])
+    assert exited.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "fewer than two families" in err[0] and "train.py" in err[0]
     assert not (tmp_path / "results").exists()

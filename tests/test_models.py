@@ -475,3 +475,26 @@ def test_bad_options_raise_model_error():
         ConstantVelocity(speed_from="magic")
     with pytest.raises(ModelError, match="passes"):
         make("lapred").predict_proposals(random_batch(2), passes=0)
+
+
+def test_pgp_mbrm_aggregator_turns_the_same_samples_into_modes():
+    """aggregator=mbrm: inference-time switch; modes come from the MBRM solver on the
+    decoded samples (uniform weights), probabilities are cell masses summing to one."""
+    torch.manual_seed(0)
+    kmeans = PGPMember(num_modes=4, samples_eval=60, samples_val=60, samples_train=8)
+    mbrm = PGPMember(num_modes=4, samples_eval=60, samples_val=60, aggregator="mbrm")
+    mbrm.load_state_dict(kmeans.state_dict())
+    batch = random_batch(batch_size=3)
+    out = mbrm.eval()(batch)
+    assert out.traj.shape == (3, 4, FUTURE_STEPS, 2)
+    assert torch.allclose(out.prob.sum(1), torch.ones(3), atol=1e-5)
+    assert bool((out.prob[:, :-1] >= out.prob[:, 1:] - 1e-7).all())  # most probable first
+    reference = kmeans.eval()(batch)
+    assert not torch.allclose(out.traj, reference.traj)  # another aggregator, other modes
+    mbrm.train()
+    assert mbrm(batch).traj.shape == (3, 4, FUTURE_STEPS, 2)  # training keeps k-means
+
+
+def test_pgp_unknown_aggregator_names_the_valid_ones():
+    with pytest.raises(ModelError, match=r"model.aggregator='nosuch'.*kmeans, mbrm"):
+        PGPMember(aggregator="nosuch")

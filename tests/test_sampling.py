@@ -126,6 +126,27 @@ def test_two_clusters_land_on_both_with_their_masses(name, options):
     assert torch.allclose(sel.prob[0], torch.tensor([0.7, 0.3]), atol=1e-5)
 
 
+def test_mbrm_on_equally_weighted_decoded_samples_recovers_the_mixture():
+    """PGP's aggregator=mbrm: S decoded samples, each weighing 1/S. The modes land on the
+    two manoeuvres and their probabilities are the shares of samples (not 1/k each)."""
+    generator = torch.Generator().manual_seed(0)
+    t = torch.linspace(0.5, 6.0, 12)
+    straight = torch.stack([torch.zeros_like(t), 2 * t], -1)
+    left = torch.stack([-0.25 * t**2, 2 * t], -1)
+    share = 0.65
+    samples = 400
+    which = torch.rand(samples, generator=generator) < share
+    noise = 0.2 * torch.randn(samples, 12, 2, generator=generator)
+    traj = torch.where(which[:, None, None], straight, left) + noise
+    weight = torch.full((1, samples), 1.0 / samples)
+    sel = get_sampler("mbrm")(traj[None], weight, 2)
+    ade = lambda a, b: torch.linalg.vector_norm(a - b, dim=-1).mean().item()  # noqa: E731
+    first, second = (straight, left) if which.float().mean() > 0.5 else (left, straight)
+    assert ade(sel.traj[0, 0], first) < 0.3 and ade(sel.traj[0, 1], second) < 0.3
+    expected = torch.tensor([which.float().mean(), 1 - which.float().mean()])
+    assert torch.allclose(sel.prob[0], expected, atol=0.02)
+
+
 @pytest.mark.parametrize(
     "name,options",
     [("topk", {}), ("nms_kmeans", {}), ("mbrm", {}), ("mbrm", {"restarts": 3}), ("oracle", {})],

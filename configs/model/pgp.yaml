@@ -1,6 +1,7 @@
 name: pgp            # used in member paths
 decoder: xy          # xy: PGP's latent-variable xy decoder + k-means; path: the lane-path ablation
-epochs: {xy: 8, path: 12}  # training length per decoder on the demo world, CPU
+aggregator: kmeans   # samples -> modes at inference: kmeans (PGP's own) or mbrm (xy decoder)
+epochs: {xy: 6, path: 12}  # training length per decoder on the demo world, CPU
 max_epochs: ${model.epochs.${model.decoder}}
 module:
   _target_: models.pgp.build
@@ -21,6 +22,7 @@ module:
     kmeans_iters: 10
     kmeans_stride: 3     # k-means on every 3rd step, as PGP
     probabilities: rank  # rank: PGP's Ward-merge ranking, 1/rank; size: cluster sizes
+    aggregator: ${model.aggregator}
     w_modes: 1.0         # minADE_K of the cluster means
     w_policy: 0.5        # behaviour cloning of the ground-truth traversal
     eval_seed: 0         # fixed sampling seed at eval, so deterministic members repeat exactly
