@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat requirements.txt | cksum | cut -d' ' -f1)
 
-.PHONY: setup demo test test-all test-slurm lint format bench clean
+.PHONY: setup demo extras test test-all test-slurm lint format bench clean
 
 $(STAMP): requirements.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -36,6 +36,15 @@ lint: setup
 format: setup
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
+
+# The experiments outside the demo's time budget, on the demo's members (after make demo):
+# Algorithm 1's sensitivity grid, the map-aware risk, MBRM as PGP's aggregator, and the
+# lane-path decoder ablation (its own world copy and 2 seeds a family under artifacts/path).
+extras: demo
+	$(PY) evaluate.py experiment=paper_sensitivity force=true
+	$(PY) evaluate.py experiment=map_risk force=true
+	$(PY) evaluate.py experiment=pgp_aggregator force=true
+	$(PY) demo.py --decoder path --root artifacts/path --seeds 2 --members-only
 
 bench: setup
 	$(PY) bench/run.py

@@ -91,14 +91,16 @@ def member_overrides(root: Path, decoder: str, model: str, seed: int, variant: s
 TRAIN_SETTINGS = ["++trainer.limit_val_batches=0.25"]
 
 
-def member_lanes(root: Path, seeds: int, decoder: str) -> list[list[list[str]]]:
-    """The cv floor, the members of 4x_mixed (every family x seed) and one MC-dropout
-    variant per family, as two lanes of about equal work (lists of train.py overrides)."""
+def member_lanes(
+    root: Path, seeds: int, decoder: str, dropout: bool = True
+) -> list[list[list[str]]]:
+    """The cv floor, the members of 4x_mixed (every family x seed) and (``dropout``) one
+    MC-dropout variant per family, as two lanes of about equal work (train.py overrides)."""
     lanes: list[list[list[str]]] = [[], [member_overrides(root, decoder, "cv", 0, "deterministic")]]
     for seed in range(seeds):
         for model in FAMILIES.split(","):
             lanes[seed % 2].append(member_overrides(root, decoder, model, seed, "deterministic"))
-    for model, lane in (("lapred", 0), ("laformer", 0), ("pgp", 1)):
+    for model, lane in (("lapred", 0), ("laformer", 0), ("pgp", 1)) if dropout else ():
         lanes[lane].append(member_overrides(root, decoder, model, 0, "dropout"))
     return lanes
 
@@ -152,6 +154,12 @@ def main() -> None:
         help="members' decoder: each family's own (xy) or the lane-path ablation (path; "
         "use its own --root, e.g. artifacts/path)",
     )
+    parser.add_argument(
+        "--members-only",
+        action="store_true",
+        help="train the deterministic members and the cv floor, report them, stop (no "
+        "MC-dropout variants, no tables): what the path ablation needs",
+    )
     parser.add_argument("--train-lane", help=argparse.SUPPRESS)  # internal: see run_lanes
     args = parser.parse_args()
     if args.train_lane:
@@ -177,16 +185,35 @@ def main() -> None:
     timings["baselines"] = run(
         "Devkit baselines on val", "-m", "data.synthetic.baselines", "--dataroot", str(world)
     )
+    timings["world stats"] = run(
+        "World statistics (lateral offset of the val ground truth)",
+        "-m",
+        "data.synthetic.stats",
+        "--dataroot",
+        str(world),
+        "--out",
+        str(root / "results" / "world_stats" / "results.json"),
+    )
     timings["preprocess"] = run(
         "Preprocess train, train_val, val", "-m", "data.preprocess", *common
     )
     timings["train members"] = run_lanes(
-        f"Train the cv floor, the 4x_mixed members and MC-dropout variants (decoder={args.decoder})",
-        member_lanes(root, args.seeds, args.decoder),
+        f"Train the cv floor, the 4x_mixed members and MC-dropout variants (decoder={args.decoder})"
+        if not args.members_only
+        else f"Train the cv floor and the deterministic members (decoder={args.decoder})",
+        member_lanes(root, args.seeds, args.decoder, dropout=not args.members_only),
     )
     timings["members report"] = run(
-        "Members: quality and disagreement", "-m", "experiments.member_report", "--root", str(root)
+        "Members: quality, disagreement and diversity",
+        "-m",
+        "experiments.member_report",
+        "--root",
+        str(root),
     )
+    if args.members_only:
+        summary(root, timings)
+        (root / "demo-timings.json").write_text(json.dumps(timings, indent=2))
+        return
     results = root / "results"
     evaluate(
         timings,

@@ -28,7 +28,7 @@ def run(cfg: DictConfig) -> Path:
     """Run the configured experiment and write its result folder; returns its path."""
     check_evaluate_config(cfg)
     # The experiments (torch, samplers, metrics) load only once the settings are known good.
-    from experiments.registry import EXPERIMENTS
+    from experiments.registry import experiment
     from experiments.results import ResultFolder
     from experiments.workbench import Workbench
 
@@ -40,7 +40,7 @@ def run(cfg: DictConfig) -> Path:
     folder = ResultFolder(Path(cfg.paths.root) / "results", name, force=cfg.force)
     folder.check()  # before the work: existing results without force, unwritable folder
 
-    outcome = EXPERIMENTS[cfg.experiment.name](Workbench(cfg))
+    outcome = experiment(cfg.experiment.name)(Workbench(cfg))
     outcome.results["name"] = name
     outcome.results["config"] = OmegaConf.to_container(cfg, resolve=True)
     final = folder.write(outcome.results, figures=outcome.figures, extra=outcome.submission)

@@ -149,6 +149,13 @@ def config_changes(member_dir: Path, cfg: DictConfig) -> list[str]:
 def check_config(cfg: DictConfig) -> None:
     """Types and ranges of every setting (TrainConfig, ModelConfig, ModuleConfig), one line."""
     check_settings(cfg, TrainConfig)
+    decoder, epochs = cfg.model.get("decoder"), cfg.model.get("epochs")
+    if isinstance(epochs, DictConfig) and decoder not in epochs:  # before ${...decoder} resolves
+        raise SettingError(
+            f"model.decoder={decoder!r} is not a decoder of {cfg.model.name}: use one of "
+            f"{', '.join(map(str, epochs))} (xy: the family's own decoder, path: the lane-path "
+            "ablation)"
+        )
     # Resolved first: the model's own interpolations (max_epochs per decoder) refer to the
     # root config, which a node merged on its own no longer sees.
     model = OmegaConf.create(OmegaConf.to_container(cfg.model, resolve=True))
@@ -185,7 +192,6 @@ def train_member(cfg: DictConfig) -> Path:
             f"train.py: member {label} is complete at {member_dir}; skipping (force=true retrains)"
         )
         return member_dir
-    member_dir.mkdir(parents=True, exist_ok=True)  # an uncreatable folder fails before the work
     # Lightning and torch load only now: a bad command or a complete member is answered fast.
     import lightning as L
     import torch
@@ -196,8 +202,9 @@ def train_member(cfg: DictConfig) -> Path:
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
-    # The model first: a bad model option (e.g. model.decoder=nosuch) stops before the data.
+    # The model first: a bad model option (e.g. model.aggregator=nosuch) writes nothing.
     model = build(cfg.model.module, "model.module", dropout=cfg.variant.dropout)
+    member_dir.mkdir(parents=True, exist_ok=True)  # an uncreatable folder fails before the work
     datamodule = build(cfg.data, "data")
     datamodule.prepare_data()
 

@@ -95,6 +95,7 @@ class Table2Config:
     default_name: str = MISSING
     methods: list[str] = setting(["mbrm_paper", "mbrm"])
     compositions: list[str] = MISSING
+    all_metrics: bool = False  # also off-road and true_* (slow; the table shows neither)
 
 
 @dataclass
@@ -121,6 +122,7 @@ class ProposalSweepConfig:
     max_members_per_family: int = setting(6, ge=1)
     methods: list[str] = MISSING
     base: SweepBase = field(default_factory=SweepBase)
+    all_metrics: bool = False  # also off-road and true_* (slow; Fig. 2 shows neither)
 
 
 @dataclass

@@ -40,7 +40,7 @@ def run_proposal_sweep(bench: Workbench) -> Outcome:
     base_spec = MemberSpec(exp.base.model, variant, exp.base.seed)
     base_method = exp.base.method
     base_members = bench.members([base_spec], split)
-    base_scorer = bench.scorer(base_members, split)
+    base_scorer = bench.scorer(base_members, split, all_metrics=exp.get("all_metrics", False))
     base_pooled = bench.pooled(base_members, base_scorer)
     base_sampler = bench.sampler(base_method)
     base: dict[int, dict] = {}
@@ -67,7 +67,7 @@ def run_proposal_sweep(bench: Workbench) -> Outcome:
         specs = [MemberSpec(f, variant, s) for s in range(n) for f in families]
         members = bench.members(specs, split)
         all_members.update({m.spec: m for m in members})
-        scorer = bench.scorer(members, split)
+        scorer = bench.scorer(members, split, all_metrics=exp.get("all_metrics", False))
         pooled = bench.pooled(members, scorer)
         for k in bench.ks:
             scores = scorer.score(bench.select(samplers[method], pooled, k), k)

@@ -268,20 +268,141 @@ def sensitivity(results: dict) -> str:
 
 
 def members(results: dict) -> str:
-    """The per-family member table of experiments.member_report."""
-    return results["markdown"].strip()
+    """The per-family member table of experiments.member_report (its own renderer)."""
+    from experiments.member_report import markdown
+
+    return markdown(results).strip()
 
 
 def diversity(results: dict) -> str:
-    return results["markdown"].strip()
+    """The diversity report of experiments.diversity (its own renderer)."""
+    from experiments.diversity import markdown
+
+    return markdown(results).strip()
 
 
-# NAME -> (docs/results file stem, where it comes from under <root>/results/, renderer)
+def map_risk(results: dict) -> str:
+    rows = [r for r in results["rows"] if "lambda" in r]
+    ks = sorted({r["k"] for r in rows})
+    lambdas = sorted({r["lambda"] for r in rows})
+    by = index(rows, "lambda", "k")
+    metrics = ("offroad", "minADE", "minFDE", "MR")
+    header = ["lambda"] + [f"{m}_{k}" for k in ks for m in metrics]
+    lines = [
+        [f"{lam:g}" + (" (plain mbrm)" if lam == 0 else "")]
+        + [f3(by[(lam, k)][m]) for k in ks for m in metrics]
+        for lam in lambdas
+    ]
+    pooled = next((r for r in results["rows"] if "lambda" not in r), None)
+    claims = []
+    if pooled is not None:
+        claims.append(
+            f"- The pooled proposals themselves ({pooled['k']} per agent): off-road rate "
+            f"{f3(pooled['offroad'])}."
+        )
+    plain = {k: by[(0.0, k)] for k in ks}
+    good = [
+        lam
+        for lam in lambdas
+        if lam > 0
+        and all(by[(lam, k)]["offroad"] <= 0.5 * plain[k]["offroad"] for k in ks)
+        and by[(lam, 5)]["minADE"] <= 1.02 * plain[5]["minADE"]
+    ]
+    for k in ks:
+        best = min(lambdas, key=lambda lam: by[(lam, k)]["offroad"])
+        claims.append(
+            f"- k = {k}: plain mbrm leaves the road on {f3(plain[k]['offroad'])} of its "
+            f"selections; the lowest rate is {f3(by[(best, k)]['offroad'])} at lambda = {best:g} "
+            f"(minADE_{k} {f3(by[(best, k)]['minADE'])} vs {f3(plain[k]['minADE'])})."
+        )
+    if good:
+        claims.append(
+            f"- At lambda = {good[0]:g} the off-road rate is at most half of plain mbrm's at "
+            f"every k with minADE_5 within 2% of it."
+        )
+    else:
+        claims.append(
+            "- No lambda halves the off-road rate at every k while keeping minADE_5 within 2% "
+            "of plain mbrm's."
+        )
+    return "\n".join([table(header, lines), "", *claims])
+
+
+def pgp_aggregator(results: dict) -> str:
+    rows = results["rows"]
+    summary = [r for r in rows if "seeds" in r]
+    ensemble = [r for r in rows if "seed" not in r and "seeds" not in r]
+    ks = sorted({r["k"] for r in rows})
+    header = ["Model(s)", "aggregator"] + [
+        f"{m}_{k}" for k in ks for m in ("minADE", "minFDE", "MR")
+    ]
+    header.append("ms per batch")
+    lines = []
+    for group in (summary, ensemble):
+        by = index(group, "ensemble", "aggregator", "k")
+        keys = list(dict.fromkeys((r["ensemble"], r["aggregator"]) for r in group))
+        for ens, agg in keys:
+            first = by[(ens, agg, ks[0])]
+            name = ens if first.get("seeds") else f"{ens}, mbrm pooling"
+            lines.append(
+                [name, agg]
+                + [cell(by[(ens, agg, k)], m) for k in ks for m in ("minADE", "minFDE", "MR")]
+                + [
+                    cell(first, "ms_per_batch").replace(".000", "")
+                    if first.get("ms_per_batch")
+                    else "–"
+                ]
+            )
+    claims = []
+    by = index(summary, "aggregator", "k")
+    ens = index(ensemble, "aggregator", "k")
+    for k in ks:
+        a, b = by.get(("kmeans", k)), by.get(("mbrm", k))
+        if a and b:
+            claims.append(
+                f"- k = {k}, PGP alone: minADE_{k} {f3(a['minADE'])} with k-means, "
+                f"{f3(b['minADE'])} with MBRM; minFDE_{k} {f3(a['minFDE'])} vs {f3(b['minFDE'])}; "
+                f"MR_{k} {f3(a['MR'])} vs {f3(b['MR'])}."
+            )
+        a, b = ens.get(("kmeans", k)), ens.get(("mbrm", k))
+        if a and b:
+            claims.append(
+                f"- k = {k}, pooled in {a['ensemble']} with mbrm: minADE_{k} {f3(a['minADE'])} "
+                f"with k-means PGP members, {f3(b['minADE'])} with MBRM ones."
+            )
+    a, b = by.get(("kmeans", ks[0])), by.get(("mbrm", ks[0]))
+    if a and b:
+        claims.append(
+            f"- Inference per batch of 64: {a['ms_per_batch']:.0f} ms with k-means, "
+            f"{b['ms_per_batch']:.0f} ms with MBRM (median over batches, mean over seeds)."
+        )
+    return "\n".join([table(header, lines), "", *claims])
+
+
+def world(results: dict) -> str:
+    median = results["lateral_offset_median"]
+    inside = "inside" if 0.1 <= median <= 0.5 else "outside"
+    return (
+        f"On the demo world's {results['split']} ground truth ({results['points']} points) the "
+        f"median distance from the nearest lane centre is {median:.3f} m (p90 "
+        f"{results['lateral_offset_p90']:.3f} m), {inside} the 0.1-0.5 m of real drivers."
+    )
+
+
+# NAME -> (docs/results file stem, its results folder under the runs' root, renderer); the
+# lane-path ablation is the demo run with its own root, <root>/path (demo.py --decoder path).
 BLOCKS: dict[str, tuple[str, str, Callable[[dict], str]]] = {
-    "table1": ("table1", "table1-4x_mixed", table1),
-    "table2": ("table2", "table2", table2),
-    "sweep": ("proposal_sweep", "proposal_sweep", sweep),
-    "sensitivity": ("paper_sensitivity", "paper_sensitivity", sensitivity),
+    "world": ("world_stats", "results/world_stats", world),
+    "members": ("members", "results/members", members),
+    "members_path": ("members_path", "path/results/members", members),
+    "diversity": ("diversity", "results/diversity", diversity),
+    "diversity_path": ("diversity_path", "path/results/diversity", diversity),
+    "table1": ("table1", "results/table1-4x_mixed", table1),
+    "table2": ("table2", "results/table2", table2),
+    "sweep": ("proposal_sweep", "results/proposal_sweep", sweep),
+    "sensitivity": ("paper_sensitivity", "results/paper_sensitivity", sensitivity),
+    "map_risk": ("map_risk", "results/map_risk", map_risk),
+    "pgp_aggregator": ("pgp_aggregator", "results/pgp_aggregator", pgp_aggregator),
 }
 _BLOCK = re.compile(r"(<!-- results:(\w+) -->\n)(.*?)(<!-- /results:\2 -->)", re.S)
 
@@ -310,8 +431,12 @@ def render(text: str, results_dir: Path = RESULTS) -> str:
 
 def strip(results: dict) -> dict:
     """What the README needs of a results.json: no config, no member file paths."""
-    keep = {k: v for k, v in results.items() if k not in ("config", "members")}
-    keep["member_count"] = len(results.get("members") or [])
+    keep = {k: v for k, v in results.items() if k not in ("config", "members", "pairs")}
+    members = results.get("members") or []
+    if members and all(isinstance(m, str) for m in members):  # the diversity report's names
+        keep["members"] = members
+    else:
+        keep["member_count"] = len(members)
     return keep
 
 
@@ -320,7 +445,7 @@ def collect(root: Path, results_dir: Path = RESULTS) -> list[Path]:
     results_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for stem, source, _ in BLOCKS.values():
-        path = root / "results" / source / "results.json"
+        path = root / source / "results.json"
         if not path.is_file():
             print(f"readme: {path} is missing: block {stem} keeps its committed results")
             continue

@@ -26,6 +26,7 @@ class Scorer:
     device: torch.device
     offroad: bool = True
     miss_threshold: float = 2.0
+    true_errors: bool = True  # true_* under the oracle futures, when the targets have them
     origin: torch.Tensor = field(init=False)
     gt: torch.Tensor = field(init=False)
     oracle: torch.Tensor | None = field(init=False)
@@ -68,7 +69,7 @@ class Scorer:
                     self.to_global(top).cpu(), self.targets.map_name, str(self.targets.dataroot)
                 )
             )
-        if self.oracle is not None:
+        if self.oracle is not None and self.true_errors:
             row["true_minADE"] = _mean(metrics.expected_min_ade(pred, prob, self.oracle, k))
             row["true_minFDE"] = _mean(metrics.expected_min_fde(pred, prob, self.oracle, k))
         return row

@@ -20,7 +20,7 @@ def run_table2(bench: Workbench) -> Outcome:
         specs = resolve_members(group_config("ensemble", name))
         members = bench.members(specs, split)
         all_members.update({m.spec: m for m in members})
-        scorer = bench.scorer(members, split)
+        scorer = bench.scorer(members, split, all_metrics=cfg.experiment.get("all_metrics", False))
         pooled = bench.pooled(members, scorer)
         for method, sampler in samplers.items():
             for k in bench.ks:

@@ -35,7 +35,7 @@ class Workbench:
     root: Path = field(init=False)
     device: torch.device = field(init=False)
     _targets: dict[tuple[str, str], Targets] = field(default_factory=dict, init=False)
-    _scorers: dict[tuple[str, str], Scorer] = field(default_factory=dict, init=False)
+    _scorers: dict[tuple[str, str, bool], Scorer] = field(default_factory=dict, init=False)
     _members: dict[tuple[MemberSpec, str], LoadedMember] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
@@ -74,15 +74,18 @@ class Workbench:
             self._targets[key] = load_targets(self.root, data_hash, split)
         return self._targets[key]
 
-    def scorer(self, members: list[LoadedMember], split: str) -> Scorer:
+    def scorer(self, members: list[LoadedMember], split: str, all_metrics: bool = True) -> Scorer:
+        """The split's scorer; ``all_metrics=False`` leaves out the off-road rate (the
+        devkit's spline resampling of every mode is most of a table's time) and true_*."""
         data_hash = str(members[0].proposals.meta["data_hash"])
-        key = (data_hash, split)
+        key = (data_hash, split, all_metrics)
         if key not in self._scorers:
             self._scorers[key] = Scorer(
                 self.targets(data_hash, split),
                 self.device,
-                offroad=self.cfg.offroad,
+                offroad=self.cfg.offroad and all_metrics,
                 miss_threshold=self.cfg.miss_threshold,
+                true_errors=all_metrics,
             )
         return self._scorers[key]
 

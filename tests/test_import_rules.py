@@ -80,24 +80,7 @@ def project_error_classes() -> list[tuple[str, str]]:
     return found
 
 
-PENDING = {  # owned elsewhere: its base class changes in that owner's branch
-    ("data.synthetic.errors", "WorldError"),
-}
-
-
-@pytest.mark.parametrize(
-    ("module", "name"),
-    [
-        pytest.param(
-            *item,
-            marks=pytest.mark.xfail(strict=True, reason="data/synthetic/ is not this branch's")
-            if item in PENDING
-            else (),
-        )
-        for item in project_error_classes()
-    ],
-    ids=lambda value: value,
-)
+@pytest.mark.parametrize(("module", "name"), project_error_classes(), ids=lambda value: value)
 def test_every_project_error_derives_from_one_base(module, name):
     cls = getattr(importlib.import_module(module), name)
     assert issubclass(cls, MbrmError), f"{module}.{name} does not derive from MbrmError"

@@ -1,6 +1,6 @@
 name: laformer       # used in member paths
 decoder: xy          # xy: LAformer's Laplace GRU decoder + refinement; path: the lane-path ablation
-epochs: {xy: 6, path: 8}  # training length per decoder on the demo world, CPU
+epochs: {xy: 4, path: 8}  # training length per decoder on the demo world, CPU
 max_epochs: ${model.epochs.${model.decoder}}
 module:
   _target_: models.laformer.build

@@ -1,6 +1,6 @@
 name: lapred         # used in member paths
 decoder: xy          # xy: LaPred's own K mode heads of xy; path: the lane-path ablation
-epochs: {xy: 12, path: 12}  # training length per decoder on the demo world, CPU
+epochs: {xy: 8, path: 12}  # training length per decoder on the demo world, CPU
 max_epochs: ${model.epochs.${model.decoder}}
 module:
   _target_: models.lapred.build

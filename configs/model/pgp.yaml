@@ -1,7 +1,7 @@
 name: pgp            # used in member paths
 decoder: xy          # xy: PGP's latent-variable xy decoder + k-means; path: the lane-path ablation
 aggregator: kmeans   # samples -> modes at inference: kmeans (PGP's own) or mbrm (xy decoder)
-epochs: {xy: 6, path: 12}  # training length per decoder on the demo world, CPU
+epochs: {xy: 4, path: 12}  # training length per decoder on the demo world, CPU
 max_epochs: ${model.epochs.${model.decoder}}
 module:
   _target_: models.pgp.build

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from data.synthetic.errors import WorldError
+from common.entry import one_line_errors
 from data.synthetic.presets import PRESETS
 from data.synthetic.world import generate_world
 
@@ -61,10 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        out = generate_world(args.out, args.preset, args.seed, args.force, args.oracle_futures)
-    except WorldError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        with one_line_errors("data.synthetic"):  # a WorldError is one line and exit 2
+            out = generate_world(args.out, args.preset, args.seed, args.force, args.oracle_futures)
     except KeyboardInterrupt:
         print("error: interrupted; no world was written", file=sys.stderr)
         return 130

@@ -21,6 +21,7 @@ from nuscenes.eval.prediction.splits import get_prediction_challenge_split  # no
 from nuscenes.map_expansion.map_api import NuScenesMap  # noqa: E402
 from nuscenes.prediction import PredictHelper  # noqa: E402
 
+from common.entry import one_line_errors  # noqa: E402
 from data.synthetic.errors import WorldError  # noqa: E402
 from data.synthetic.stats import endpoint_groups  # noqa: E402
 from data.synthetic.world import VERSION  # noqa: E402
@@ -51,8 +52,10 @@ def _box(x, y, yaw, w, length):
     return corners @ np.array([[c, s], [-s, c]]) + [x, y]
 
 
-def pick_token(dataroot: Path, split: str) -> str:
-    """A target whose oracle futures split into the most sizeable groups (a telling picture)."""
+def pick_token(dataroot: Path, split: str, helper: PredictHelper, reach: float = 2.0) -> str:
+    """A target whose oracle futures split into the most sizeable groups (a telling
+    picture), among those whose ground truth ends within ``reach`` metres of an oracle
+    future's endpoint: the picture then shows the futures covering what happened."""
     path = dataroot / "oracle" / f"{split}.npz"
     if path.is_file():
         z = np.load(path)
@@ -61,7 +64,11 @@ def pick_token(dataroot: Path, split: str) -> str:
             min_size = max(2, ends.shape[1] // 8)
             groups = np.array([endpoint_groups(e, 5.0, min_size) for e in ends])
             spread = np.ptp(ends, axis=1).max(-1)
-            return str(z["tokens"][int(np.lexsort((spread, groups))[-1])])
+            for i in np.lexsort((spread, groups))[::-1]:
+                inst, sample = str(z["tokens"][i]).split("_")
+                gt = helper.get_future_for_agent(inst, sample, 6, in_agent_frame=False)
+                if len(gt) and np.linalg.norm(ends[i] - gt[-1], axis=-1).min() <= reach:
+                    return str(z["tokens"][i])
     tokens = get_prediction_challenge_split(split, str(dataroot))
     if not tokens:
         raise WorldError(f"{dataroot}: the {split} split has no targets to draw")
@@ -80,11 +87,11 @@ def render(
         raise WorldError(
             f"{root}: no {VERSION}/scene.json; generate a world first (python -m data.synthetic)"
         )
-    token = token or pick_token(root, split)
-    if token.count("_") != 1:
+    if token is not None and token.count("_") != 1:
         raise WorldError(f"bad token {token!r}: expected <instance>_<sample>")
     nusc = NuScenes(VERSION, dataroot=str(root), verbose=False)
     helper = PredictHelper(nusc)
+    token = token or pick_token(root, split, helper)
     inst, sample = token.split("_")
     try:
         ann = helper.get_sample_annotation(inst, sample)
@@ -185,16 +192,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--token",
         default=None,
-        help="<instance>_<sample>; default: the most multi-modal val target",
+        help="<instance>_<sample>; default: the most multi-modal val target whose ground "
+        "truth ends within 2 m of an oracle future",
     )
     parser.add_argument("--split", default="val", choices=["train", "train_val", "val"])
     parser.add_argument("--radius", type=float, default=70.0)
     args = parser.parse_args(argv)
-    try:
+    with one_line_errors("data.synthetic.render"):
         path = render(args.dataroot, args.out, args.token, args.split, args.radius)
-    except WorldError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     print(f"wrote {path}")
     return 0
 

@@ -7,11 +7,13 @@ groups?) and how far the ground truth wanders from the lane centre lines.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from common.entry import one_line_errors
 from data.synthetic.errors import WorldError
 
 
@@ -89,18 +91,30 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--dataroot", required=True, help="a synthetic (or real) nuScenes root")
     parser.add_argument("--split", default="val", help="prediction split (default val)")
+    parser.add_argument("--out", type=Path, help="also write the numbers to this JSON file")
     args = parser.parse_args(argv)
-    try:
+    with one_line_errors("data.synthetic.stats"):
         offsets = lateral_offsets(args.dataroot, args.split)
-    except WorldError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     p50, p90 = np.percentile(offsets, [50, 90])
     print(
         f"{args.split}: |lateral offset| of the ground truth from the nearest lane centre "
         f"(devkit map API), {len(offsets)} points: median {p50:.3f} m, p90 {p90:.3f} m, "
         f"max {offsets.max():.3f} m"
     )
+    if args.out is not None:
+        report = {
+            "name": "world_stats",
+            "dataroot": str(args.dataroot),
+            "split": args.split,
+            "points": int(len(offsets)),
+            "lateral_offset_median": float(p50),
+            "lateral_offset_p90": float(p90),
+            "lateral_offset_max": float(offsets.max()),
+        }
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.out.with_name(f".{args.out.name}.tmp")
+        tmp.write_text(json.dumps(report, indent=2) + "\n")
+        tmp.replace(args.out)
     return 0
 
 
