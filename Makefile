@@ -38,9 +38,11 @@ format: setup
 	$(VENV)/bin/ruff check --fix .
 
 # The experiments outside the demo's time budget, on the demo's members (after make demo):
-# Algorithm 1's sensitivity grid, the map-aware risk, MBRM as PGP's aggregator, and the
+# the devkit's baselines and the world's statistics, Algorithm 1's sensitivity grid, the map-aware risk, MBRM as PGP's aggregator, and the
 # lane-path decoder ablation (its own world copy and 2 seeds a family under artifacts/path).
 extras: demo
+	$(PY) -m data.synthetic.baselines --dataroot artifacts/worlds/demo-seed0
+	$(PY) -m data.synthetic.stats --dataroot artifacts/worlds/demo-seed0 --out artifacts/results/world_stats/results.json
 	$(PY) evaluate.py experiment=paper_sensitivity force=true
 	$(PY) evaluate.py experiment=map_risk force=true
 	$(PY) evaluate.py experiment=pgp_aggregator force=true

@@ -3,9 +3,9 @@
     python demo.py [--root artifacts] [--seeds 4] [--decoder xy|path]
 
 Generates the demo world, preprocesses it, trains the members of 4x_mixed
-plus one MC-dropout variant per family and the constant-velocity floor,
-then evaluates Table I, Table II and the proposal sweep. Every step is one
-of the project's own commands and reuses what is already complete, so a
+and the constant-velocity floor, then one MC-dropout variant per family beside
+the member report, Table I and the proposal sweep, and last Table II. Every step
+is one of the project's own commands and reuses what is already complete, so a
 rerun takes about a minute.
 """
 
@@ -42,11 +42,11 @@ def run_parallel(title: str, commands: list[list[str]]) -> float:
     return seconds
 
 
-def summary(root: Path, timings: dict[str, float]) -> None:
+def summary(root: Path, timings: dict[str, float], total: float) -> None:
     print("\n=== Summary ===")
     for title, seconds in timings.items():
         print(f"  {seconds:7.1f} s  {title}")
-    print(f"  {sum(timings.values()):7.1f} s  total")
+    print(f"  {total:7.1f} s  total (wall; the side-by-side steps overlap)")
     results = root / "results"
     for folder in sorted(p for p in results.iterdir() if p.is_dir()) if results.exists() else []:
         print(f"\n{folder}/")
@@ -59,19 +59,26 @@ def summary(root: Path, timings: dict[str, float]) -> None:
         print(table.read_text())
 
 
-def up_to_date(result: Path, root: Path) -> bool:
-    """A result newer than every member's proposals: a rerun can reuse it."""
+def up_to_date(result: Path, root: Path, variant: str) -> bool:
+    """A result newer than the proposals of every member of ``variant`` (* = any) it reads:
+    a rerun can reuse it."""
     done = result / "results.json"
     if not done.exists():
         return False
-    newest = max((p.stat().st_mtime for p in root.glob("members/*/*/*/proposals/*.npz")), default=0)
-    return done.stat().st_mtime > newest
+    files = root.glob(f"members/*/{variant}/*/proposals/*.npz")
+    return done.stat().st_mtime > max((p.stat().st_mtime for p in files), default=0)
 
 
 def evaluate(
-    timings: dict, key: str, title: str, result: Path, root: Path, *overrides: str
+    timings: dict,
+    key: str,
+    title: str,
+    result: Path,
+    root: Path,
+    *overrides: str,
+    variant: str = "deterministic",
 ) -> None:
-    if up_to_date(result, root):
+    if up_to_date(result, root, variant):
         print(f"\n=== {title} ===\n{result} is newer than every member's proposals: reused")
         return
     timings[key] = run(title, "evaluate.py", *overrides, "force=true", f"paths.root={root}")
@@ -87,22 +94,39 @@ def member_overrides(root: Path, decoder: str, model: str, seed: int, variant: s
     return [*overrides, "data.num_workers=0", *TRAIN_SETTINGS]
 
 
-# Validation while fitting only picks the best checkpoint: a quarter of train_val does.
-TRAIN_SETTINGS = ["++trainer.limit_val_batches=0.25"]
+# Validation while fitting only picks the best checkpoint: a quarter of train_val, once, after
+# the last epoch (the learning rate has decayed to zero by then), does.
+TRAIN_SETTINGS = [
+    "++trainer.limit_val_batches=0.25",
+    "++trainer.num_sanity_val_steps=0",
+    "++trainer.check_val_every_n_epoch=${model.max_epochs}",
+]
 
 
-def member_lanes(
-    root: Path, seeds: int, decoder: str, dropout: bool = True
-) -> list[list[list[str]]]:
-    """The cv floor, the members of 4x_mixed (every family x seed) and (``dropout``) one
-    MC-dropout variant per family, as two lanes of about equal work (train.py overrides)."""
+def member_lanes(root: Path, seeds: int, decoder: str) -> list[list[list[str]]]:
+    """The cv floor and the members of 4x_mixed (every family x seed), as two lanes of about
+    equal work (lists of train.py overrides)."""
     lanes: list[list[list[str]]] = [[], [member_overrides(root, decoder, "cv", 0, "deterministic")]]
     for seed in range(seeds):
         for model in FAMILIES.split(","):
             lanes[seed % 2].append(member_overrides(root, decoder, model, seed, "deterministic"))
-    for model, lane in (("lapred", 0), ("laformer", 0), ("pgp", 1)) if dropout else ():
-        lanes[lane].append(member_overrides(root, decoder, model, 0, "dropout"))
     return lanes
+
+
+def dropout_lanes(root: Path, decoder: str) -> list[list[list[str]]]:
+    """One MC-dropout variant per family: PGP's and LAformer's (the longer ones) in a lane of
+    their own, LaPred's before the reports and Tables in the other (see main)."""
+    pgp, laformer, lapred = (
+        member_overrides(root, decoder, model, 0, "dropout")
+        for model in ("pgp", "laformer", "lapred")
+    )
+    return [[pgp, laformer], [lapred]]
+
+
+def start_lane(lane: list[list[str]]) -> subprocess.Popen:
+    for overrides in lane:
+        print(f"$ python train.py {' '.join(overrides)}  (in the background)", flush=True)
+    return subprocess.Popen([sys.executable, __file__, "--train-lane", json.dumps(lane)])
 
 
 def run_lanes(title: str, lanes: list[list[list[str]]]) -> float:
@@ -165,6 +189,7 @@ def main() -> None:
     if args.train_lane:
         train_lane(json.loads(args.train_lane))
         return
+    started = time.perf_counter()
     root = Path(args.root)
     world = root / "worlds" / "demo-seed0"
     common = [f"paths.root={root}"]
@@ -182,38 +207,26 @@ def main() -> None:
             "--seed",
             "0",
         )
-    timings["baselines"] = run(
-        "Devkit baselines on val", "-m", "data.synthetic.baselines", "--dataroot", str(world)
-    )
-    timings["world stats"] = run(
-        "World statistics (lateral offset of the val ground truth)",
-        "-m",
-        "data.synthetic.stats",
-        "--dataroot",
-        str(world),
-        "--out",
-        str(root / "results" / "world_stats" / "results.json"),
-    )
     timings["preprocess"] = run(
         "Preprocess train, train_val, val", "-m", "data.preprocess", *common
     )
     timings["train members"] = run_lanes(
-        f"Train the cv floor, the 4x_mixed members and MC-dropout variants (decoder={args.decoder})"
-        if not args.members_only
-        else f"Train the cv floor and the deterministic members (decoder={args.decoder})",
-        member_lanes(root, args.seeds, args.decoder, dropout=not args.members_only),
-    )
-    timings["members report"] = run(
-        "Members: quality, disagreement and diversity",
-        "-m",
-        "experiments.member_report",
-        "--root",
-        str(root),
+        f"Train the cv floor and the 4x_mixed members (decoder={args.decoder})",
+        member_lanes(root, args.seeds, args.decoder),
     )
     if args.members_only:
-        summary(root, timings)
-        (root / "demo-timings.json").write_text(json.dumps(timings, indent=2))
+        report(timings, root)
+        finish(root, timings, started)
         return
+    # The MC-dropout variants only Table II reads: PGP's and LAformer's train in the background
+    # while this process trains LaPred's, then reports and evaluates what needs only the
+    # deterministic members (two cores, both busy).
+    background, foreground = dropout_lanes(root, args.decoder)
+    print("\n=== MC-dropout variants, beside the reports, Table I and Fig. 2 ===", flush=True)
+    phase = time.perf_counter()
+    lane = start_lane(background)
+    timings["train MC-dropout lapred"] = run_lanes("MC-dropout variant of LaPred", [foreground])
+    report(timings, root)
     results = root / "results"
     evaluate(
         timings,
@@ -224,9 +237,6 @@ def main() -> None:
         "ensemble=4x_mixed",
     )
     evaluate(
-        timings, "table2", "Table II (compositions)", results / "table2", root, "experiment=table2"
-    )
-    evaluate(
         timings,
         "sweep",
         "Fig. 2 (proposal sweep)",
@@ -235,8 +245,44 @@ def main() -> None:
         "experiment=proposal_sweep",
         f"experiment.max_members_per_family={args.seeds}",
     )
-    summary(root, timings)
-    (root / "demo-timings.json").write_text(json.dumps(timings, indent=2))
+    if lane.wait() != 0:
+        print(f"demo: training the MC-dropout variants failed (exit {lane.returncode}).")
+        sys.exit(lane.returncode)
+    timings["MC-dropout variants + reports, Table I, Fig. 2 (side by side)"] = (
+        time.perf_counter() - phase
+    )
+    evaluate(
+        timings,
+        "table2",
+        "Table II (compositions)",
+        results / "table2",
+        root,
+        "experiment=table2",
+        variant="*",
+    )
+    finish(root, timings, started)
+
+
+def report(timings: dict, root: Path) -> None:
+    timings["members report"] = run(
+        "Members: quality, disagreement and diversity",
+        "-m",
+        "experiments.member_report",
+        "--root",
+        str(root),
+    )
+
+
+def finish(root: Path, timings: dict, started: float) -> None:
+    """The summary, and demo-timings.json: each step, and the total wall time (the steps
+    beside the background lane overlap it, so they do not add up to the total)."""
+    total = time.perf_counter() - started
+    summary(root, timings, total)
+    record = {"steps_s": timings, "total_s": total}
+    path = root / "demo-timings.json"
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    tmp.replace(path)
 
 
 if __name__ == "__main__":

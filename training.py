@@ -8,6 +8,7 @@ uninterrupted one, and logs progress in lines off a terminal (``LogLines``).
 from __future__ import annotations
 
 import time
+import warnings
 from pathlib import Path
 
 import lightning as L
@@ -96,6 +97,9 @@ class Throughput(Callback):
 def build_trainer(
     cfg: DictConfig, member_dir: Path, throughput: Throughput, model: L.LightningModule
 ) -> tuple[L.Trainer, ModelCheckpoint]:
+    if (cfg.trainer.get("check_val_every_n_epoch") or 1) > 1:
+        # Epochs without validation have no metric to monitor yet: expected, not a problem.
+        warnings.filterwarnings("ignore", message=r".*could not find the monitored key")
     checkpoint = ModelCheckpoint(
         dirpath=member_dir / "checkpoints",
         filename="best",

@@ -328,6 +328,13 @@ def map_risk(results: dict) -> str:
     return "\n".join([table(header, lines), "", *claims])
 
 
+def milliseconds(row: dict) -> str:
+    if row.get("ms_per_batch") is None:
+        return "–"
+    std = row.get("ms_per_batch_std")
+    return f"{row['ms_per_batch']:.0f}" + (f" ± {std:.0f}" if std is not None else "")
+
+
 def pgp_aggregator(results: dict) -> str:
     rows = results["rows"]
     summary = [r for r in rows if "seeds" in r]
@@ -347,11 +354,7 @@ def pgp_aggregator(results: dict) -> str:
             lines.append(
                 [name, agg]
                 + [cell(by[(ens, agg, k)], m) for k in ks for m in ("minADE", "minFDE", "MR")]
-                + [
-                    cell(first, "ms_per_batch").replace(".000", "")
-                    if first.get("ms_per_batch")
-                    else "–"
-                ]
+                + [milliseconds(first)]
             )
     claims = []
     by = index(summary, "aggregator", "k")
@@ -373,10 +376,17 @@ def pgp_aggregator(results: dict) -> str:
     a, b = by.get(("kmeans", ks[0])), by.get(("mbrm", ks[0]))
     if a and b:
         claims.append(
-            f"- Inference per batch of 64: {a['ms_per_batch']:.0f} ms with k-means, "
+            f"- Inference per predict batch: {a['ms_per_batch']:.0f} ms with k-means, "
             f"{b['ms_per_batch']:.0f} ms with MBRM (median over batches, mean over seeds)."
         )
     return "\n".join([table(header, lines), "", *claims])
+
+
+def demo(results: dict) -> str:
+    """demo.py's own timings (artifacts/demo-timings.json): its steps and its wall time."""
+    lines = [[name, f"{seconds:.0f} s"] for name, seconds in results["steps_s"].items()]
+    lines.append(["demo.py in all (wall, after the install)", f"{results['total_s'] / 60:.1f} min"])
+    return table(["step", "time"], lines)
 
 
 def world(results: dict) -> str:
@@ -392,6 +402,7 @@ def world(results: dict) -> str:
 # NAME -> (docs/results file stem, its results folder under the runs' root, renderer); the
 # lane-path ablation is the demo run with its own root, <root>/path (demo.py --decoder path).
 BLOCKS: dict[str, tuple[str, str, Callable[[dict], str]]] = {
+    "demo": ("demo_timings", "demo-timings.json", demo),
     "world": ("world_stats", "results/world_stats", world),
     "members": ("members", "results/members", members),
     "members_path": ("members_path", "path/results/members", members),
@@ -432,10 +443,10 @@ def render(text: str, results_dir: Path = RESULTS) -> str:
 def strip(results: dict) -> dict:
     """What the README needs of a results.json: no config, no member file paths."""
     keep = {k: v for k, v in results.items() if k not in ("config", "members", "pairs")}
-    members = results.get("members") or []
+    members = results.get("members")
     if members and all(isinstance(m, str) for m in members):  # the diversity report's names
         keep["members"] = members
-    else:
+    elif members is not None:
         keep["member_count"] = len(members)
     return keep
 
@@ -445,7 +456,8 @@ def collect(root: Path, results_dir: Path = RESULTS) -> list[Path]:
     results_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for stem, source, _ in BLOCKS.values():
-        path = root / source / "results.json"
+        path = root / source
+        path = path if path.suffix == ".json" else path / "results.json"
         if not path.is_file():
             print(f"readme: {path} is missing: block {stem} keeps its committed results")
             continue

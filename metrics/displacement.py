@@ -90,7 +90,10 @@ def miss_rate(
 _EXPECTED_CHUNK_VALUES = 1 << 24
 
 
-def _expected(pred, prob, futures, k, reduce) -> torch.Tensor:
+def _expected(pred, prob, futures, k, reduce, steps: slice = slice(None)) -> torch.Tensor:
+    """Mean over the futures of the min over the top-k modes of ``reduce`` of the pointwise
+    distances at ``steps``. Only the top-k modes and the steps the reduction reads are
+    compared with the futures (the minADE/minFDE values are the same, bit for bit)."""
     pred, prob, futures = as_tensors(pred, prob, futures)
     if futures.ndim != 4 or futures.shape[-1] != 2:
         raise MetricsError(f"futures must be [A, F, T, 2]; got shape {tuple(futures.shape)}")
@@ -98,13 +101,15 @@ def _expected(pred, prob, futures, k, reduce) -> torch.Tensor:
     if f < 1:
         raise MetricsError("futures has no sampled futures (F = 0); give at least one")
     check_inputs(pred, prob, futures[:, 0], k)
-    order = devkit_mode_order(prob)
+    top = devkit_mode_order(prob)[:, : min(k, pred.shape[1])]
+    pred = torch.gather(pred, 1, top[:, :, None, None].expand(-1, -1, *pred.shape[2:]))
+    pred, futures = pred[:, :, steps], futures[:, :, steps]
     per_chunk = max(1, _EXPECTED_CHUNK_VALUES // max(1, f * pred.shape[1] * pred.shape[2]))
     out = []
     for start in range(0, a, per_chunk):
         sl = slice(start, start + per_chunk)
-        dist = pointwise_distances(pred[sl].unsqueeze(1), futures[sl].unsqueeze(2))  # [a,F,K,T]
-        out.append(min_over_top_k(reduce(dist), order[sl], k).mean(-1))
+        dist = pointwise_distances(pred[sl].unsqueeze(1), futures[sl].unsqueeze(2))  # [a,F,k,T]
+        out.append(reduce(dist).amin(-1).mean(-1))
     return torch.cat(out).to(_result_dtype(pred))
 
 
@@ -120,4 +125,4 @@ def expected_min_fde(
     pred: torch.Tensor, prob: torch.Tensor, futures: torch.Tensor, k: int
 ) -> torch.Tensor:
     """Per-agent expected minFDE_k [A] under F sampled futures [A, F, T, 2]."""
-    return _expected(pred, prob, futures, k, lambda d: d[..., -1])
+    return _expected(pred, prob, futures, k, lambda d: d[..., -1], steps=slice(-1, None))

@@ -27,9 +27,9 @@ def test_every_results_block_is_in_the_readme():
 def test_a_hand_edited_number_in_a_block_fails(name):
     text = README.read_text()
     body = blocks(text)[name]
-    number = re.search(r"\d+\.\d{3}", body)
+    number = re.search(r"\d+\.\d{3}", body) or re.search(r"\d+ s\b", body)
     assert number is not None, f"block {name} shows no number"
-    digit = number.end() - 1
+    digit = number.start() if number.group().endswith(" s") else number.end() - 1
     wrong = str((int(body[digit]) + 1) % 10)
     edited_body = body[:digit] + wrong + body[digit + 1 :]
     edited = text.replace(body, edited_body, 1)

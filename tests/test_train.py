@@ -305,13 +305,15 @@ def test_demo_trains_every_member_once_in_two_lanes(tmp_path):
 
     lanes = demo.member_lanes(tmp_path, 4, "path")
     assert len(lanes) == 2
+    dropout = demo.dropout_lanes(tmp_path, "path")
     members = [
         tuple(o for o in m if o.split("=")[0] in ("model", "seed", "variant"))
-        for m in lanes[0] + lanes[1]
+        for m in [*lanes[0], *lanes[1], *dropout[0], *dropout[1]]
     ]
     assert len(members) == len(set(members)) == 1 + 12 + 3  # cv, 4 seeds x 3 families, dropout
-    for lane in lanes:
+    for lane in [*lanes, *dropout]:
         for overrides in lane:
             assert f"paths.root={tmp_path}" in overrides and "data.num_workers=0" in overrides
             assert ("model.decoder=path" in overrides) != ("model=cv" in overrides)
     assert abs(len(lanes[0]) - len(lanes[1])) <= 1
+    assert {m[2] for m in members[-3:]} == {"variant=dropout"}

@@ -21,7 +21,7 @@ def _int(text: str) -> int:
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, no usage dump
-        print(f"error: {message}", file=sys.stderr)
+        print(f"data.synthetic: error: {message}", file=sys.stderr)
         sys.exit(2)
 
 
@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         with one_line_errors("data.synthetic"):  # a WorldError is one line and exit 2
             out = generate_world(args.out, args.preset, args.seed, args.force, args.oracle_futures)
     except KeyboardInterrupt:
-        print("error: interrupted; no world was written", file=sys.stderr)
+        print("data.synthetic: error: interrupted; no world was written", file=sys.stderr)
         return 130
     print("\n".join(summary_lines(generate_world.last_summary)))
     print(f"  dataroot: {out}")
