@@ -161,6 +161,9 @@ def check_config(cfg: DictConfig) -> None:
     model = OmegaConf.create(OmegaConf.to_container(cfg.model, resolve=True))
     typed(model, ModelConfig, "model.")
     typed(model.module, ModuleConfig, "model.module.")
+    block = model.module.get(model.get("decoder") or "")
+    if isinstance(block, DictConfig):  # a family's options per decoder (xy, path)
+        typed(block, ModuleConfig, f"model.module.{model.decoder}.")
     if cfg.variant.name == "deterministic" and cfg.variant.passes != 1:
         raise SettingError(
             "a deterministic member predicts one pass: set variant=dropout for MC-dropout passes"

@@ -130,16 +130,14 @@ def table1_claims(by: dict, ensemble: str) -> list[str]:
         for metric in ("minADE", "minFDE", "MR"):
             mean_best = min(singles, key=lambda f: singles[f][metric])
             seed_best = min(bests, key=lambda f: bests[f][metric] or float("inf"))
-            beats = all(
-                ours[metric] < singles[f][metric] and ours[metric] < (bests[f][metric] or 1e9)
-                for f in singles
-            )
-            verdict = "beats" if beats else "does not beat"
+            on_mean = all(ours[metric] < singles[f][metric] for f in singles)
+            on_seed = all(ours[metric] < (bests[f][metric] or 1e9) for f in singles)
             claims.append(
-                f"- {metric}_{k}: {ensemble} with mbrm (ours) {f3(ours[metric])} {verdict} every "
-                f"single family's Top-k (best family by its mean over seeds: {mean_best} "
-                f"{cell(by.get(('topk', mean_best, k)), metric)}; best single seed: {seed_best} "
-                f"{f3(bests[seed_best][metric])})."
+                f"- {metric}_{k}: {ensemble} with mbrm (ours) {f3(ours[metric])} "
+                f"{'beats' if on_mean else 'does not beat'} every family's Top-k averaged over "
+                f"its seeds (best: {mean_best} {cell(by.get(('topk', mean_best, k)), metric)}), "
+                f"and {'beats' if on_seed else 'does not beat'} the best single seed "
+                f"({seed_best} {f3(bests[seed_best][metric])})."
             )
     return claims
 
@@ -253,14 +251,20 @@ def sensitivity(results: dict) -> str:
             n for n in paper if "steps=256" in n and "lr=0.1" in n and "init=proposals" in n
         )
         b, d = by[(best, k)], by[(default, k)]
-        share = (d["q_risk"] - mine["q_risk"]) and (b["q_risk"] - mine["q_risk"]) / (
-            d["q_risk"] - mine["q_risk"]
-        )
+        lead = d["q_risk"] - mine["q_risk"]
+        if b["q_risk"] < mine["q_risk"]:
+            verdict = "tuned, Algorithm 1 overtakes ours"
+        elif lead > 0:
+            verdict = (
+                f"{100 * (b['q_risk'] - mine['q_risk']) / lead:.0f}% of our lead survives tuning"
+            )
+        else:
+            verdict = "ours has no lead at the paper's settings"
         claims.append(
             f"- k = {k}: q-risk {f3(mine['q_risk'])} for ours against {f3(d['q_risk'])} for "
             f"Algorithm 1 at the paper's settings and {f3(b['q_risk'])} at its best setting "
-            f"(steps={b['steps']}, lr={b['lr']}, init={b['init']}): {100 * share:.0f}% of the "
-            f"lead survives tuning; minADE_{k} {f3(mine['minADE'])} vs {f3(d['minADE'])} and "
+            f"(steps={b['steps']}, lr={b['lr']}, init={b['init']}): {verdict}; "
+            f"minADE_{k} {f3(mine['minADE'])} vs {f3(d['minADE'])} and "
             f"{f3(b['minADE'])}; time {mine['seconds']:.2f} s vs {d['seconds']:.2f} s and "
             f"{b['seconds']:.2f} s."
         )
@@ -395,7 +399,7 @@ def world(results: dict) -> str:
     return (
         f"On the demo world's {results['split']} ground truth ({results['points']} points) the "
         f"median distance from the nearest lane centre is {median:.3f} m (p90 "
-        f"{results['lateral_offset_p90']:.3f} m), {inside} the 0.1-0.5 m of real drivers."
+        f"{results['lateral_offset_p90']:.3f} m), {inside} the 0.1-0.5 m the world is built for."
     )
 
 

@@ -379,4 +379,6 @@ def test_ground_truth_wanders_tenths_of_a_metre_from_the_lane_centre(tiny_world)
     offsets = lateral_offsets(tiny_world, "val")
     assert len(offsets) == 24 * 12
     assert 0.1 <= float(np.median(offsets)) <= 0.5
-    assert main(["--dataroot", str(tiny_world / "missing")]) == 2
+    with pytest.raises(SystemExit) as exited:  # one line on stderr, exit 2
+        main(["--dataroot", str(tiny_world / "missing")])
+    assert exited.value.code == 2

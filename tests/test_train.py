@@ -47,9 +47,16 @@ def test_member_is_written_with_proposals(root, family):
     assert member == root / "members" / family / "deterministic" / "seed=0"
     info = yaml.safe_load((member / "member.yaml").read_text())
     decoder = "cv" if family == "cv" else "xy"  # each family's own decoder by default
+    member_class = {
+        "lapred": "models.lapred.LaPredMember",
+        "pgp": "models.pgp.PGPMember",
+        "laformer": "models.laformer.LAformerMember",
+        "cv": "models.baselines.ConstantVelocity",
+    }[family]
     assert info["member"] == {
         "model": family,
         "decoder": decoder,
+        "class": member_class,
         "variant": "deterministic",
         "seed": 0,
     }
@@ -218,7 +225,7 @@ def test_bad_arguments_get_one_clear_line(tmp_path, args, expected):
         ("data.flip_prob=1.5", "data.flip_prob=1.5 must be >= 0 and <= 1"),
         ("data.sample.lane_resolution=0", "data.sample.lane_resolution=0 must be > 0"),
         ("variant.passes=0", "variant.passes=0 must be >= 1"),
-        ("model.module.num_modes=0", "model.module.num_modes=0 must be >= 1"),
+        ("model.module.xy.num_modes=0", "model.module.xy.num_modes=0 must be >= 1"),
         ("threads=0", "threads=0 must be >= 1"),
         ("trainer.log_every_n_steps=0", "trainer.log_every_n_steps=0 must be >= 1"),
         ("predict_splits=[val,test]", "'test' is not one of train, train_val, val"),
