@@ -25,11 +25,12 @@ def run(title: str, *args: str) -> float:
     return run_parallel(title, [list(args)])
 
 
-def run_parallel(title: str, commands: list[list[str]]) -> float:
-    """Run commands side by side (one torch thread each) and wait for all of them."""
+def run_parallel(title: str, commands: list[list[str]], shown: list[str] | None = None) -> float:
+    """Run commands side by side (one torch thread each) and wait for all of them; ``shown``:
+    the lines that stand for them in the log (default: the commands themselves)."""
     print(f"\n=== {title} ===", flush=True)
-    for args in commands:
-        print(f"$ python {' '.join(args)}", flush=True)
+    for line in shown or [f"python {' '.join(args)}" for args in commands]:
+        print(f"$ {line}", flush=True)
     start = time.perf_counter()
     processes = [subprocess.Popen([sys.executable, *args]) for args in commands]
     codes = [process.wait() for process in processes]
@@ -134,24 +135,9 @@ def run_lanes(title: str, lanes: list[list[list[str]]]) -> float:
     --train-lane ...: imports and built samples are paid once per lane), the lanes side
     by side with one torch thread each (two threads in one process thrash on a shared
     2-core machine)."""
-    print(f"\n=== {title} ===", flush=True)
-    for lane in lanes:
-        for overrides in lane:
-            print(f"$ python train.py {' '.join(overrides)}", flush=True)
-    start = time.perf_counter()
-    processes = [
-        subprocess.Popen([sys.executable, __file__, "--train-lane", json.dumps(lane)])
-        for lane in lanes
-        if lane
-    ]
-    codes = [process.wait() for process in processes]
-    failed = [code for code in codes if code != 0]
-    if failed:
-        print(f"demo: step '{title}' failed (exit {failed[0]}); see the message above.")
-        sys.exit(failed[0])
-    seconds = time.perf_counter() - start
-    print(f"--- {title}: {seconds:.1f} s", flush=True)
-    return seconds
+    shown = [f"python train.py {' '.join(overrides)}" for lane in lanes for overrides in lane]
+    commands = [[__file__, "--train-lane", json.dumps(lane)] for lane in lanes if lane]
+    return run_parallel(title, commands, shown)
 
 
 def train_lane(members: list[list[str]]) -> None:
