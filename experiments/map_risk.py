@@ -7,10 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
 from common.progress import progress_bar
-from ensemble.members import resolve_members
 from experiments.errors import ExperimentError
 from experiments.figures import figure_map_risk
 from experiments.workbench import Outcome, Workbench, members_record, row
@@ -50,13 +48,11 @@ def run_map_risk(bench: Workbench) -> Outcome:
     rate of the pooled proposals themselves."""
     cfg = bench.cfg
     exp = cfg.experiment
-    ens_cfg = OmegaConf.to_container(cfg.ensemble, resolve=True)
     split = cfg.split
-    members = bench.members(resolve_members(ens_cfg), split)
-    scorer = bench.scorer(members, split)
+    run = bench.ensemble()
+    ens_cfg, members, scorer, pooled = run.config, run.members, run.scorer, run.pooled
     if not scorer.offroad:
         raise ExperimentError("experiment=map_risk scores off-road rates: set offroad=true")
-    pooled = bench.pooled(members, scorer)
     field = offroad_field(scorer.targets, scorer.origin, exp.resolution, exp.margin, exp.sigma)
     rows = []
     for lam in progress_bar(list(exp.lambdas), desc="map risk lambda"):

@@ -5,10 +5,7 @@ from __future__ import annotations
 import itertools
 import time
 
-from omegaconf import OmegaConf
-
 from common.progress import progress_bar
-from ensemble.members import resolve_members
 from experiments.workbench import Outcome, Workbench, members_record, row
 
 
@@ -16,11 +13,9 @@ def run_paper_sensitivity(bench: Workbench) -> Outcome:
     """q-risk, minADE_k, minFDE_k and seconds per setting and k on ``cfg.ensemble``."""
     cfg = bench.cfg
     exp = cfg.experiment
-    ens_cfg = OmegaConf.to_container(cfg.ensemble, resolve=True)
     split = cfg.split
-    members = bench.members(resolve_members(ens_cfg), split)
-    scorer = bench.scorer(members, split)
-    pooled = bench.pooled(members, scorer)
+    run = bench.ensemble()
+    ens_cfg, members, scorer, pooled = run.config, run.members, run.scorer, run.pooled
     grid = list(itertools.product(exp.steps, exp.lr, exp.init))
     jobs = [(exp.reference, {})] + [
         (exp.solver, {"steps": s, "lr": lr, "init": init}) for s, lr, init in grid

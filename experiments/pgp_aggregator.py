@@ -20,32 +20,24 @@ from omegaconf import OmegaConf
 from common.progress import progress_bar
 from ensemble.checkpoints import read_member
 from ensemble.inference import member_proposals
-from ensemble.members import LoadedMember, resolve_members
+from ensemble.members import LoadedMember
 from ensemble.proposals import ProposalSet
 from experiments.errors import ExperimentError
 from experiments.workbench import Outcome, Workbench, members_record, row
-from models.pgp import AGGREGATORS
 
 
 def run_pgp_aggregator(bench: Workbench) -> Outcome:
     cfg = bench.cfg
     exp = cfg.experiment
-    ens_cfg = OmegaConf.to_container(cfg.ensemble, resolve=True)
-    split = cfg.split
-    unknown = [a for a in exp.aggregators if a not in AGGREGATORS]
-    if unknown:
-        raise ExperimentError(
-            f"experiment.aggregators: {unknown} are not PGP aggregators; use {list(AGGREGATORS)}"
-        )
-    specs = resolve_members(ens_cfg)
-    pgp_specs = [s for s in specs if s.model == exp.family]
+    split = cfg.split  # experiment.aggregators: checked by its schema (PgpAggregatorConfig)
+    run = bench.ensemble()
+    ens_cfg, members, scorer = run.config, run.members, run.scorer
+    pgp_specs = [m.spec for m in members if m.spec.model == exp.family]
     if not pgp_specs:
         raise ExperimentError(
             f"ensemble {ens_cfg['name']!r} has no {exp.family} member: choose an ensemble "
             "with PGP members (e.g. ensemble=4x_mixed)"
         )
-    members = bench.members(specs, split)
-    scorer = bench.scorer(members, split)
     topk, pooling = bench.sampler(exp.member_method), bench.sampler(exp.ensemble_method)
     rows: list[dict] = []
     notes: list[str] = []

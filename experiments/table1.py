@@ -7,10 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
 from common.progress import progress_bar
-from ensemble.members import MemberSpec, resolve_members
+from ensemble.members import MemberSpec
 from ensemble.pool import PooledSet
 from experiments.figures import figure1
 from experiments.samplers import sampler_family
@@ -24,13 +23,11 @@ def run_table1(bench: Workbench) -> Outcome:
     """Every sampler of ``samplers`` on one ensemble, each member family's own Top-k, the
     oracle, and optionally fitted member weights and a devkit submission."""
     cfg = bench.cfg
-    ens_cfg = OmegaConf.to_container(cfg.ensemble, resolve=True)
-    specs = resolve_members(ens_cfg)
     split = cfg.split
-    ens_name = ens_cfg["name"]
-    members = bench.members(specs, split)
-    scorer = bench.scorer(members, split)
-    pooled = bench.pooled(members, scorer)
+    run = bench.ensemble()
+    members, scorer, pooled = run.members, run.scorer, run.pooled
+    ens_name = run.name
+    specs = [m.spec for m in members]
     for k in bench.ks:
         pooled.require_k(k)
     notes: list[str] = []

@@ -9,16 +9,31 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from omegaconf import OmegaConf
 
 import sampling
 from data.targets import Targets, load_targets
 from ensemble.errors import MemberMismatchError
-from ensemble.members import LoadedMember, MemberSpec, load_members
+from ensemble.members import LoadedMember, MemberSpec, load_members, resolve_members
 from ensemble.pool import PooledSet, pool
 from ensemble.proposals import check_tokens
 from experiments.samplers import build_sampler
 from experiments.scoring import Scorer
 from sampling import Selection
+
+
+@dataclass
+class EnsembleRun:
+    """One configured ensemble, loaded: what most experiments start from."""
+
+    config: dict
+    members: list[LoadedMember]
+    scorer: Scorer
+    pooled: PooledSet
+
+    @property
+    def name(self) -> str:
+        return str(self.config["name"])
 
 
 def pick_device(name: str) -> torch.device:
@@ -88,6 +103,13 @@ class Workbench:
                 true_errors=all_metrics,
             )
         return self._scorers[key]
+
+    def ensemble(self) -> EnsembleRun:
+        """``cfg.ensemble`` on ``cfg.split``: its config dict, members, scorer and pool."""
+        config = OmegaConf.to_container(self.cfg.ensemble, resolve=True)
+        members = self.members(resolve_members(config), self.cfg.split)
+        scorer = self.scorer(members, self.cfg.split)
+        return EnsembleRun(config, members, scorer, self.pooled(members, scorer))
 
     def pooled(self, members: list[LoadedMember], scorer: Scorer, member_weights=None) -> PooledSet:
         """Pooled proposals, target-centred, on the device."""

@@ -37,9 +37,9 @@ def _flatten(metrics: dict, ks: list[int]) -> dict[str, float]:
     return out
 
 
-def baseline_metrics(dataroot: str | Path, split: str = "val") -> dict[str, dict[str, float]]:
-    """{"ConstantVelocityHeading": {...}, "PhysicsOracle": {...}, "GroundTruth": {...}}."""
-    root = Path(dataroot)
+def split_tokens(root: Path, split: str) -> list[str]:
+    """The prediction split's '<instance>_<sample>' tokens of a dataroot, read by the devkit;
+    one line when the dataroot is no world or the split is unknown or empty."""
     if not (root / VERSION / "scene.json").is_file():
         raise WorldError(
             f"{root}: no {VERSION}/scene.json; generate a world with python -m data.synthetic --out {root}"
@@ -50,6 +50,13 @@ def baseline_metrics(dataroot: str | Path, split: str = "val") -> dict[str, dict
         raise WorldError(f"bad split {split!r}: {e}") from None
     if not tokens:
         raise WorldError(f"{root}: the {split} split has no prediction targets")
+    return tokens
+
+
+def baseline_metrics(dataroot: str | Path, split: str = "val") -> dict[str, dict[str, float]]:
+    """{"ConstantVelocityHeading": {...}, "PhysicsOracle": {...}, "GroundTruth": {...}}."""
+    root = Path(dataroot)
+    tokens = split_tokens(root, split)
     nusc = NuScenes(VERSION, dataroot=str(root), verbose=False)
     helper = PredictHelper(nusc)
     config = load_prediction_config(helper, CONFIG)

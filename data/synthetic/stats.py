@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from common.entry import one_line_errors
-from data.synthetic.errors import WorldError
 
 
 def endpoint_groups(endpoints: np.ndarray, gap: float = 5.0, min_size: int = 1) -> int:
@@ -47,25 +46,15 @@ def lateral_offsets(dataroot: str | Path, split: str = "val", resolution: float 
     or lane-connector centre line, measured through the devkit (PredictHelper for the
     futures, NuScenesMap.discretize_lanes for the centre lines at `resolution` metres)."""
     from nuscenes import NuScenes
-    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
     from nuscenes.map_expansion.map_api import NuScenesMap
     from nuscenes.prediction import PredictHelper
     from scipy.spatial import cKDTree
 
+    from data.synthetic.baselines import split_tokens
     from data.synthetic.world import VERSION
 
     root = Path(dataroot)
-    if not (root / VERSION / "scene.json").is_file():
-        raise WorldError(
-            f"{root}: no {VERSION}/scene.json; generate a world with "
-            f"python -m data.synthetic --out {root}"
-        )
-    try:
-        tokens = get_prediction_challenge_split(split, str(root))
-    except ValueError as e:
-        raise WorldError(f"bad split {split!r}: {e}") from None
-    if not tokens:
-        raise WorldError(f"{root}: the {split} split has no prediction targets")
+    tokens = split_tokens(root, split)
     helper = PredictHelper(NuScenes(VERSION, dataroot=str(root), verbose=False))
     points: dict[str, list[np.ndarray]] = {}
     for token in tokens:
