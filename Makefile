@@ -18,11 +18,14 @@ setup: $(STAMP)
 demo: setup
 	$(PY) demo.py
 
+# Tests in TEST_WORKERS processes (pytest-xdist), a test file per worker at a time: most of
+# the suite's time is single-threaded (interpreter start-ups of the CLIs, numba's first compile).
+TEST_WORKERS ?= 2
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test-all: setup
-	$(PY) -m pytest -q -m ""
+	$(PY) -m pytest -q -m "" -n $(TEST_WORKERS) --dist loadfile
 
 # The optional SLURM launcher, exercised through submitit's local executor.
 test-slurm: setup

@@ -19,20 +19,32 @@ on arrays), ``metrics.submission`` (``write_submission``, ``read_submission``: t
 leaderboard JSON). Bad input raises ``metrics.MetricsError``.
 """
 
-from metrics.displacement import expected_min_ade, expected_min_fde, min_ade, min_fde, miss_rate
-from metrics.errors import MetricsError
-from metrics.offroad import offroad_rate
-from metrics.running import MinADE, MinFDE, MissRate
+import importlib
 
-__all__ = [
-    "MetricsError",
-    "MinADE",
-    "MinFDE",
-    "MissRate",
-    "expected_min_ade",
-    "expected_min_fde",
-    "min_ade",
-    "min_fde",
-    "miss_rate",
-    "offroad_rate",
-]
+# Imported on first use (PEP 562): the off-road rate loads the devkit's map tools and the
+# running metrics torchmetrics, about 2.5 s that scoring a table or a CLI error never needs.
+_HOMES = {
+    "MetricsError": "metrics.errors",
+    "MinADE": "metrics.running",
+    "MinFDE": "metrics.running",
+    "MissRate": "metrics.running",
+    "expected_min_ade": "metrics.displacement",
+    "expected_min_fde": "metrics.displacement",
+    "min_ade": "metrics.displacement",
+    "min_fde": "metrics.displacement",
+    "miss_rate": "metrics.displacement",
+    "offroad_rate": "metrics.offroad",
+}
+__all__ = sorted(_HOMES)
+
+
+def __getattr__(name: str):
+    if name not in _HOMES:
+        raise AttributeError(f"module 'metrics' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_HOMES[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_HOMES})

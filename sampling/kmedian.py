@@ -8,7 +8,7 @@ weiszfeld_iters Weiszfeld steps, relocation of unused centres) until the relativ
 improvement is <= tol or max_iter rounds. Risks other than plain ADE: the best end under
 the true risk, then polish_steps Adam steps at polish_lr on it (None: 0 for ADE, else 64).
 backend="numba" runs what kmedian_kernels covers (plain ADE, <= 3 starts, one Weiszfeld
-step, no polish, CPU float32/64); everything else runs in torch.
+step, no polish, CPU float32/64); everything else runs in torch (kmedian_torch.py).
 """
 
 from __future__ import annotations
@@ -21,24 +21,14 @@ from sampling import kmedian_kernels
 from sampling.algorithm1 import refine
 from sampling.baselines import cpu_generator
 from sampling.kmeans import nms_indices, sample_index
-from sampling.risk import (
-    BOUND_SLACK,
-    Levels,
-    NearestCentre,
-    Risk,
-    agent_chunks,
-    gather_traj,
-    norm2,
-    pairwise_ade,
-    scatter_centres,
-)
+from sampling.kmedian_torch import lloyd_weiszfeld
+from sampling.risk import BOUND_SLACK, Levels, Risk, agent_chunks, gather_traj, norm2
 from sampling.types import SamplingError, Solution
 
 STARTS = ("greedy", "nms", "farthest")  # then "random"
 KERNEL_STARTS = len(STARTS)
-SOLVER_CHUNK_ELEMENTS = 1 << 21  # ~145 agents: Lloyd's passes stay near the L2 cache
+SOLVER_CHUNK_ELEMENTS = 1 << 22  # ~290 agents a torch chunk: measured fastest on the bench machine
 GREEDY_CHUNK_ELEMENTS = 1 << 20
-COINCIDENT = 1e-6  # metres: a centre this close to a proposal sits on it
 MAX_KERNEL_LEVELS = 16
 
 
@@ -83,7 +73,11 @@ class KMedian:
                 self._solve_torch(traj[sl], weight[sl], k, risk.rows(sl), levels, seed + sl.start)
                 for sl in agent_chunks(traj.shape[0], per_agent, SOLVER_CHUNK_ELEMENTS)
             ]
-            centres, value, init_risk = (torch.cat(p) for p in zip(*parts, strict=True))
+            centres, value, init_risk, masses = zip(*parts, strict=True)
+            centres, value, init_risk = torch.cat(centres), torch.cat(value), torch.cat(init_risk)
+            if polish == 0:
+                masses = None if masses[0] is None else torch.cat(masses)
+                return Solution(centres, value, init_risk, masses)
         if polish > 0:
             centres, value = refine(
                 traj, weight, centres, risk, levels, polish, self.polish_lr, True, backend
@@ -145,10 +139,10 @@ class KMedian:
     def _solve_torch(self, traj, weight, k, risk, levels, seed):
         generator = cpu_generator(seed)  # random restarts only
         names = [STARTS[i] if i < len(STARTS) else "random" for i in range(self.restarts)]
-        best_c = best_r = init_r = None
+        best_c = best_r = init_r = best_m = None
         for name in names:
             start = self._start(name, traj, weight, k, generator)
-            centres, value, start_risk = lloyd_weiszfeld(
+            centres, value, start_risk, masses = lloyd_weiszfeld(
                 traj, weight, start, levels, self.max_iter, self.tol, self.weiszfeld_iters
             )
             if not risk.is_ade:  # the k-median solves ADE: score both ends under the risk
@@ -156,14 +150,17 @@ class KMedian:
                 value = risk.value(traj, weight, centres, levels)
                 centres = torch.where((start_risk < value)[:, None, None, None], start, centres)
                 value = torch.minimum(start_risk, value)
+                masses = None  # cells under the risk's own distance: finalise computes them
             if best_r is None:
-                best_c, best_r, init_r = centres, value, start_risk
+                best_c, best_r, init_r, best_m = centres, value, start_risk, masses
                 continue
             better = value < best_r
             best_c = torch.where(better[:, None, None, None], centres, best_c)
             best_r = torch.minimum(best_r, value)
             init_r = torch.minimum(init_r, start_risk)
-        return best_c, best_r, init_r
+            if masses is not None:
+                best_m = torch.where(better[:, None], masses, best_m)
+        return best_c, best_r, init_r, best_m
 
 
 # ---------------------------------------------------------------- starts
@@ -176,13 +173,16 @@ def greedy_facility_location(
     time_stride-th step (ending at the last): each pick lowers sum_s w_s min_j d_sj the
     most (ties to the lower index). Nested. Indices [A,k]."""
     steps = traj[:, :, time_stride - 1 :: time_stride] if time_stride > 1 else traj
-    s = traj.shape[1]
+    # Planes [2, A, m, S], proposals last: the pairwise passes then run over rows of S
+    # (with the endpoint alone, m = 1, a last dimension of 1 made them 3x slower).
+    planes = steps.permute(3, 0, 2, 1).contiguous()
+    s, m = traj.shape[1], steps.shape[2]
     picks = []
     # Small chunks: the [chunk, S, S] tables then stay in the core's cache across the k picks.
-    for sl in agent_chunks(traj.shape[0], s * s * steps.shape[2], GREEDY_CHUNK_ELEMENTS):
-        y, w = steps[sl], weight[sl]
-        rows = torch.arange(y.shape[0], device=y.device)
-        d = pairwise_ade(y, y)  # [a, S(proposal), S(candidate)], symmetric
+    for sl in agent_chunks(traj.shape[0], s * s * m, GREEDY_CHUNK_ELEMENTS):
+        w = weight[sl]
+        rows = torch.arange(w.shape[0], device=w.device)
+        d = _pairwise_step_mean(planes[:, sl])  # [a, S(proposal), S(candidate)], symmetric
         open_ = w > 0
         nearest = torch.full_like(w, float("inf"))
         capped = torch.empty_like(d)
@@ -197,6 +197,14 @@ def greedy_facility_location(
             chunk.append(j)
         picks.append(torch.stack(chunk, 1))
     return torch.cat(picks)
+
+
+def _pairwise_step_mean(planes: torch.Tensor) -> torch.Tensor:
+    """Mean over the m steps of ||y_s - y_j||: planes [2, a, m, S] -> [a, S, S]."""
+    dx = planes[0][:, :, :, None] - planes[0][:, :, None, :]
+    dy = planes[1][:, :, :, None] - planes[1][:, :, None, :]
+    dist = dx.mul_(dx).addcmul_(dy, dy).sqrt_()  # [a, m, S, S]
+    return dist[:, 0] if dist.shape[1] == 1 else dist.sum(1).mul_(1.0 / dist.shape[1])
 
 
 def weighted_farthest(
@@ -231,108 +239,3 @@ def start_indices(name, traj, weight, k, nms_threshold, generator, time_stride=1
     if name == "farthest":
         return weighted_farthest(traj, weight, k)
     return weighted_farthest(traj, weight, k, generator)
-
-
-# ---------------------------------------------------------------- Lloyd + Weiszfeld (torch)
-
-
-def weiszfeld_step(
-    y: torch.Tensor, centres: torch.Tensor, contributions: list[tuple[torch.Tensor, torch.Tensor]]
-) -> torch.Tensor:
-    """One Weiszfeld step per centre and time step (Vardi-Zhang rule at a coincident
-    proposal: never increases the per-centre objective). contributions: (assignment [A,S],
-    weight [A,S]) pairs, one per level."""
-    a, s, t, _ = y.shape
-    k = centres.shape[1]
-    sums = None
-    for assign, w in contributions:
-        dist = norm2(y - gather_traj(centres, assign))  # [A,S,T]
-        coincident = dist <= COINCIDENT
-        inv = torch.where(coincident, 0.0, w[:, :, None] / dist.clamp_min(COINCIDENT))
-        on = torch.where(coincident, w[:, :, None], 0.0)
-        features = torch.cat([(inv[..., None] * y).reshape(a, s, 2 * t), inv, on], -1)
-        part = scatter_centres(features, assign, k)  # [A,k,4T]
-        sums = part if sums is None else sums + part
-    num = sums[..., : 2 * t].reshape(a, k, t, 2)
-    den, on_point = sums[..., 2 * t : 3 * t], sums[..., 3 * t :]
-    target = num / den.clamp_min(1e-30)[..., None]
-    pull = norm2(num - den[..., None] * centres)  # |sum w (y - c) / d| over the others
-    stay = torch.where(pull > 0, (on_point / pull.clamp_min(1e-30)).clamp(max=1.0), 1.0)
-    moved = (1 - stay)[..., None] * target + stay[..., None] * centres
-    return torch.where((den > 0)[..., None], moved, centres)
-
-
-def _relocate_empty(y, w, cost, centres, contributions) -> torch.Tensor:
-    """A centre no proposal uses (at any level) jumps onto the costliest proposal (cost [A,S]
-    = w_s * its loss), whose loss then becomes 0."""
-    k = centres.shape[1]
-    mass = torch.zeros(y.shape[0], k, dtype=y.dtype, device=y.device)
-    for assign, wc in contributions:
-        mass.scatter_add_(1, assign, wc)
-    used = mass > 0
-    if used.all():
-        return centres
-    rows = torch.arange(y.shape[0], device=y.device)
-    centres = centres.clone()
-    for j in range(k):
-        empty = ~used[:, j]
-        if not empty.any():
-            continue
-        s = cost.argmax(-1)
-        centres[:, j] = torch.where(empty[:, None, None], y[rows, s], centres[:, j])
-        cost = torch.where(empty[:, None], cost.scatter(1, s[:, None], 0.0), cost)
-    return centres
-
-
-def lloyd_weiszfeld(
-    traj: torch.Tensor,
-    weight: torch.Tensor,
-    centres: torch.Tensor,
-    levels: Levels,
-    max_iter: int = 100,
-    tol: float = 1e-4,
-    weiszfeld_iters: int = 1,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Lloyd rounds on the ADE risk from centres [A,k,T,2]: (best centres, their risk [A],
-    the start's risk [A]). Converged agents leave the active set."""
-    ade = Risk.parse("ade")
-    parts = [
-        (omega, NearestCentre(ade, "ade", size, traj, centres)) for size, omega in levels if omega
-    ]
-    best_c = centres.clone()
-    best_r = torch.full_like(weight[:, 0], float("inf"))
-    init_r = None
-    active = torch.arange(traj.shape[0], device=traj.device)
-    y, w, c = traj, weight, centres
-    prev = torch.full_like(best_r, float("inf"))
-    for it in range(max_iter + 1):
-        r = torch.zeros_like(w[:, 0])
-        cost = torch.zeros_like(w)
-        for omega, part in parts:
-            part.update(y, c)
-            loss, _ = part.matched(y, c)
-            r += omega * (w * loss).sum(-1)
-            cost += omega * w * loss
-        if init_r is None:
-            init_r = r.clone()
-        better = r < best_r[active]
-        best_r[active] = torch.where(better, r, best_r[active])
-        best_c[active] = torch.where(better[:, None, None, None], c, best_c[active])
-        going = (prev - r) > tol * r.abs().clamp_min(1e-12)
-        if it == max_iter or not going.any():
-            break
-        if not going.all():
-            keep = going.nonzero()[:, 0]
-            active, y, w, c, r, cost = (x[keep] for x in (active, y, w, c, r, cost))
-            for _, part in parts:
-                part.keep(keep)
-        prev = r
-        contributions = [(part.assign, omega * w) for omega, part in parts]
-        before = c
-        for _ in range(weiszfeld_iters):
-            c = weiszfeld_step(y, c, contributions)
-        c = _relocate_empty(y, w, cost, c, contributions)
-        delta = ade.matched_loss("ade", before, c)
-        for _, part in parts:
-            part.moved(delta)
-    return best_c, best_r, init_r

@@ -20,7 +20,7 @@ from numba import njit
 from sampling.numba_threads import FASTMATH, run_blocks
 from sampling.types import SamplingError
 
-COINCIDENT = 1e-6  # metres, as kmedian.COINCIDENT
+COINCIDENT = 1e-6  # metres, as kmedian_torch.COINCIDENT
 # Rows of the per-proposal workspace `vs`.
 WEIGHT, COST, NEAREST = range(3)
 # Rows of the per-centre workspace `kv`.

@@ -63,10 +63,14 @@ def norm2(v: torch.Tensor) -> torch.Tensor:
 
 def pairwise_step_distances(y: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
     """||y_s,t - c_j,t|| for all s, j, t: y [A,S,T,2], c [A,k,T,2] -> [A,S,k,T]."""
-    dx = y[:, :, None, :, 0] - c[:, None, :, :, 0]
-    dy = y[:, :, None, :, 1] - c[:, None, :, :, 1]
     if torch.is_grad_enabled() and (y.requires_grad or c.requires_grad):
+        dx = y[:, :, None, :, 0] - c[:, None, :, :, 0]
+        dy = y[:, :, None, :, 1] - c[:, None, :, :, 1]
         return torch.hypot(dx, dy)
+    # Contiguous x and y planes first: passes striding over the (x, y) pairs are 2x slower.
+    yx, yy, cx, cy = (v[..., i].contiguous() for v in (y, c) for i in (0, 1))
+    dx = yx[:, :, None] - cx[:, None]
+    dy = yy[:, :, None] - cy[:, None]
     dx.mul_(dx).addcmul_(dy, dy)  # in place: memory traffic dominates here
     return dx.sqrt_()
 
@@ -293,16 +297,18 @@ def _ade_matched(y, c, assign, scale=None):
     return loss, grad.view_as(c)
 
 
-def _nearest_two(d: torch.Tensor):
-    """(argmin, min, second min) along the last dim; second min is inf for one centre."""
+def nearest_two(d: torch.Tensor):
+    """(argmin, min, second min) along the last dim; ties to the lower index; second min is
+    inf for one centre. (min, then min with the first masked: half the time of topk(2).)"""
     if d.shape[-1] == 1:
         return (
             torch.zeros_like(d[..., 0], dtype=torch.long),
             d[..., 0],
             torch.full_like(d[..., 0], float("inf")),
         )
-    val, idx = d.topk(2, dim=-1, largest=False)
-    return idx[..., 0], val[..., 0], val[..., 1]
+    first, index = d.min(-1)
+    second = d.scatter(-1, index[..., None], float("inf")).amin(-1)
+    return index, first, second
 
 
 class NearestCentre:
@@ -317,7 +323,7 @@ class NearestCentre:
         self.refresh_all(y, c)
 
     def refresh_all(self, y, c):
-        self.assign, self.upper, self.lower = _nearest_two(
+        self.assign, self.upper, self.lower = nearest_two(
             self.risk.term_loss(self.name, y, c[:, : self.size])
         )
 
@@ -333,7 +339,7 @@ class NearestCentre:
         ai = stale.div(s, rounding_mode="floor")  # flat row gathers: cheaper than 2-d indexing
         ys = y.reshape(a * s, *y.shape[2:]).index_select(0, stale)[:, None]
         cs = c[:, : self.size].index_select(0, ai)
-        assign, upper, lower = _nearest_two(self.risk.term_loss(self.name, ys, cs)[:, 0])
+        assign, upper, lower = nearest_two(self.risk.term_loss(self.name, ys, cs)[:, 0])
         self.assign.view(-1).index_copy_(0, stale, assign)
         self.upper.view(-1).index_copy_(0, stale, upper)
         self.lower.view(-1).index_copy_(0, stale, lower)

@@ -9,16 +9,15 @@ import sys
 import time
 
 import numpy as np
+from hydra import compose, initialize_config_dir
 
+from data import preprocess
 from data.cache.verify import verify_split
 from tests.helpers import REPO
 
 
-def _preprocess(tiny_world, cache_root):
+def _overrides(tiny_world, cache_root) -> list[str]:
     return [
-        sys.executable,
-        "-m",
-        "data.preprocess",
         "data=nuscenes",
         f"data.dataroot={tiny_world}",
         f"data.cache_root={cache_root}",
@@ -29,10 +28,17 @@ def _preprocess(tiny_world, cache_root):
     ]
 
 
+def _preprocess_in_process(tiny_world, cache_root) -> None:
+    """The same command run in this process: only the killed run needs its own."""
+    with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):
+        preprocess.run(compose("preprocess", overrides=_overrides(tiny_world, cache_root)))
+
+
 def test_killed_preprocessing_is_finished_by_the_next_run(tiny_world, tmp_path):
     killed_root, clean_root = tmp_path / "killed" / "cache", tmp_path / "clean" / "cache"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    process = subprocess.Popen(_preprocess(tiny_world, killed_root), cwd=REPO, env=env)
+    command = [sys.executable, "-m", "data.preprocess", *_overrides(tiny_world, killed_root)]
+    process = subprocess.Popen(command, cwd=REPO, env=env)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and process.poll() is None:
         if any(killed_root.glob("*/train/shard-*.npz")):  # some shards written, not all
@@ -45,14 +51,8 @@ def test_killed_preprocessing_is_finished_by_the_next_run(tiny_world, tmp_path):
     manifest, bad, targets_ok = verify_split(split_dir)
     assert manifest is None or bad or not targets_ok  # an interrupted split never reads as complete
 
-    rerun = subprocess.run(
-        _preprocess(tiny_world, killed_root), cwd=REPO, env=env, capture_output=True, text=True
-    )
-    assert rerun.returncode == 0, rerun.stderr[-2000:]
-    clean = subprocess.run(
-        _preprocess(tiny_world, clean_root), cwd=REPO, env=env, capture_output=True, text=True
-    )
-    assert clean.returncode == 0, clean.stderr[-2000:]
+    _preprocess_in_process(tiny_world, killed_root)
+    _preprocess_in_process(tiny_world, clean_root)
     for split in ("train", "train_val", "val"):
         (done,) = killed_root.glob(f"*/{split}")
         (reference,) = clean_root.glob(f"*/{split}")

@@ -14,7 +14,7 @@ from sampling import (
     options,
 )
 from sampling.algorithm1 import random_init, refine
-from sampling.kmedian import lloyd_weiszfeld
+from sampling.kmedian_torch import lloyd_weiszfeld
 from sampling.mbrm import MBRM
 from sampling.risk import Risk
 from tests.fixtures.sampling import paper_loop, synthetic_proposals
@@ -224,9 +224,23 @@ def test_geometric_median_on_a_heavy_point_stays_on_it():
     traj = torch.stack([torch.cat([x * t, 0 * t], -1) for x in (0.0, 1.0, 10.0)])[None]
     weight = torch.tensor([[0.2, 0.6, 0.2]])
     start = traj[:, 2:3].clone()
-    centres, risk, _ = lloyd_weiszfeld(traj, weight, start, ((1, 1.0),), max_iter=200, tol=1e-9)
+    centres, risk, _, _ = lloyd_weiszfeld(traj, weight, start, ((1, 1.0),), max_iter=200, tol=1e-9)
     assert torch.allclose(centres[0, 0, :, 0], torch.ones(T), atol=1e-4)
     assert risk.item() == pytest.approx(0.2 * 1 + 0.2 * 9, abs=1e-3)
+
+
+@pytest.mark.parametrize("ordered", [None, True], ids=["plain", "ordered"])
+def test_torch_solver_masses_are_the_cells_of_its_centres(ordered):
+    """The torch k-median hands out the cell masses of its best round (no probability pass):
+    they must equal sampling.cells' masses of the returned centres."""
+    from sampling.cells import cell_masses
+    from sampling.validation import check_inputs
+
+    traj, weight = synthetic_proposals(agents=40, seed=4, dtype=torch.float64)
+    solution = get_sampler("mbrm", backend="torch", ordered=ordered).solve(traj, weight, 10)
+    traj, weight = check_inputs(traj, weight, 10)
+    assert solution.masses is not None
+    assert torch.equal(solution.masses, cell_masses(solution.centres, traj, weight))
 
 
 def test_expected_risk_matches_brute_force():

@@ -167,11 +167,23 @@ def test_dropout_variant_writes_distinct_passes(root):
     assert not np.allclose(proposals.traj[:, 0], proposals.traj[:, 1])
 
 
-def test_killed_run_resumes_to_the_same_result(tmp_path):
-    """SIGKILL mid-epoch, rerun: resumes from last.ckpt and ends like an uninterrupted run."""
-    common = ["model=lapred", "seed=1", "model.max_epochs=3", *FAST[:-1]]
-    clean = run_cli("train.py", f"paths.root={tmp_path / 'clean'}", *common)
-    assert clean.returncode == 0, clean.stderr[-2000:]
+def test_killed_run_resumes_to_the_same_result(tmp_path, tiny_world, capsys):
+    """SIGKILL mid-epoch, rerun: resumes from last.ckpt and ends like an uninterrupted run.
+    Only the killed run needs a process of its own; the three runs share one world and cache."""
+    common = [
+        *FAST[:-1],
+        f"data.dataroot={tiny_world}",
+        f"data.cache_root={tmp_path / 'cache'}",
+        "model=lapred",
+        "seed=1",
+        "model.max_epochs=3",
+    ]
+
+    def in_process(root):
+        with initialize_config_dir(config_dir=str(REPO / "configs"), version_base="1.3"):
+            return train.train_member(compose("train", overrides=[f"paths.root={root}", *common]))
+
+    clean = in_process(tmp_path / "clean")
     kill = "extra_callbacks=[{_target_: tests.helpers.KillMidEpoch, epoch: 2, batch: 1}]"
     killed = run_cli("train.py", f"paths.root={tmp_path / 'killed'}", *common, kill)
     assert killed.returncode != 0
@@ -179,12 +191,10 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     last = torch.load(member / "checkpoints" / "last.ckpt", weights_only=True, map_location="cpu")
     assert last["epoch"] == 1  # the last finished epoch, whether or not it was the best
     assert not (member / "member.yaml").exists()  # not mistaken for complete
-    resumed = run_cli("train.py", f"paths.root={tmp_path / 'killed'}", *common)
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
-    assert "resuming" in resumed.stdout
-    a = yaml.safe_load(
-        (tmp_path / "clean" / member.relative_to(tmp_path / "killed") / "member.yaml").read_text()
-    )
+    capsys.readouterr()
+    assert in_process(tmp_path / "killed") == member
+    assert "resuming" in capsys.readouterr().out
+    a = yaml.safe_load((clean / "member.yaml").read_text())
     b = yaml.safe_load((member / "member.yaml").read_text())
     assert a["last_val_metrics"] and a["last_val_metrics"] == pytest.approx(
         b["last_val_metrics"], abs=1e-6
