@@ -5,9 +5,10 @@
 float32/float64 tensors traj [A,S,T,2], weight [A,S] (0 = padding), levels ((size, omega),
 ...) ascending, start [A,k,T,2] or None for the greedy facility-location start. The same
 definitions as kmedian.py's torch path (greedy on the strided pairwise ADE, ties to the
-lower index; exact nearest centre per level with Hamerly bounds and `slack`; one Weiszfeld
-step per round with Vardi-Zhang; relocation; tol; best iterate), equal to it in float64 up
-to summation order. masses: the cell masses of the returned centres at the level of size k
+lower index; exact nearest centre per level; one Weiszfeld step per round with Vardi-Zhang;
+relocation; tol; best iterate), equal to it in float64 up to summation order. The nearest
+centre is searched only where a proposal's exact loss is not `slack` below a lower bound on
+its runner-up (Hamerly), and then only over the centres whose own lower bound (Elkan) allows. masses: the cell masses of the returned centres at the level of size k
 (None without one). rounds: the rounds each agent ran.
 """
 
@@ -27,6 +28,37 @@ WEIGHT, COST, NEAREST = range(3)
 SCRATCH, USED, MASS, BEST_MASS = range(4)
 
 
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy", inline="always")
+def _ade(c, j, ys, s, t):
+    """Sum over steps of ||c_j - y_s|| (planar [., 2, T] rows)."""
+    total = ys.dtype.type(0)
+    for i in range(t):
+        dx = c[j, 0, i] - ys[s, 0, i]
+        dy = c[j, 1, i] - ys[s, 1, i]
+        total += np.sqrt(dx * dx + dy * dy)
+    return total
+
+
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy", inline="always")
+def _loss_terms(c, j, ys, s, t, wl, coincident, contrib):
+    """_ade(c, j, ys, s, t), and proposal s's Weiszfeld terms for centre j into contrib
+    [4T], interleaved per step: (x/d, y/d, 1/d, coincident) with weight wl."""
+    zero = ys.dtype.type(0)
+    total = zero
+    for i in range(t):
+        dx = c[j, 0, i] - ys[s, 0, i]
+        dy = c[j, 1, i] - ys[s, 1, i]
+        d = np.sqrt(dx * dx + dy * dy)
+        total += d
+        far = d > coincident
+        inv = wl / d if far else zero
+        contrib[4 * i] = inv * ys[s, 0, i]
+        contrib[4 * i + 1] = inv * ys[s, 1, i]
+        contrib[4 * i + 2] = inv
+        contrib[4 * i + 3] = zero if far else wl
+    return total
+
+
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy")
 def _greedy(yt, vs, n, t, k, stride, table, picks):
     """Greedy facility location on the pairwise ADE over every stride-th step (yt [2,T,S]
@@ -37,21 +69,29 @@ def _greedy(yt, vs, n, t, k, stride, table, picks):
     first = stride - 1 if stride > 1 else 0
     step = stride if stride > 1 else 1
     inv_m = vs.dtype.type(1.0 / len(range(first, t, step)))
+    last = first + (t - 1 - first) // step * step  # the last strided step
     for i in range(n):
         for j in range(n):
             table[i, j] = zero
-        for q in range(first, t, step):
+        for q in range(first, last, step):
             xi = yt[0, q, i]
             yi = yt[1, q, i]
             for j in range(n):
                 dx = yt[0, q, j] - xi
                 dy = yt[1, q, j] - yi
                 table[i, j] += np.sqrt(dx * dx + dy * dy)
+        # The last step with the mean, and candidate i's cost as pick 0 (the table is
+        # symmetric), in the same pass.
+        xi = yt[0, last, i]
+        yi = yt[1, last, i]
         total = zero
         for j in range(n):
-            table[i, j] *= inv_m
-            total += vs[WEIGHT, j] * table[i, j]
-        vs[COST, i] = total  # candidate i's cost as pick 0 (the table is symmetric)
+            dx = yt[0, last, j] - xi
+            dy = yt[1, last, j] - yi
+            d = (table[i, j] + np.sqrt(dx * dx + dy * dy)) * inv_m
+            table[i, j] = d
+            total += vs[WEIGHT, j] * d
+        vs[COST, i] = total
     arg = 0
     for j in range(1, n):
         if vs[COST, j] < vs[COST, arg]:
@@ -92,9 +132,9 @@ def _greedy(yt, vs, n, t, k, stride, table, picks):
 
 
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy")
-def _assign_all(yt, n, c, t, level_size, assign, bounds, acc, best, second, arg):
+def _assign_all(yt, n, c, t, level_size, assign, runner_up, lower, acc, best, second, arg):
     """Exact nearest and second-nearest centre (ADE, ties to the lower index) of every
-    proposal at every level into assign, bounds[0] (upper) and bounds[1] (lower),
+    proposal at every level into assign and runner_up, and every distance into lower,
     vectorised over proposals."""
     inv_t = acc.dtype.type(1.0 / t)
     inf = acc.dtype.type(np.inf)
@@ -116,6 +156,7 @@ def _assign_all(yt, n, c, t, level_size, assign, bounds, acc, best, second, arg)
                 acc[s] += np.sqrt(dx * dx + dy * dy)
         for s in range(n):
             d = acc[s] * inv_t
+            lower[j, s] = d
             b = best[s]
             second[s] = b if d < b else (d if d < second[s] else second[s])
             arg[s] = j if d < b else arg[s]
@@ -123,14 +164,13 @@ def _assign_all(yt, n, c, t, level_size, assign, bounds, acc, best, second, arg)
         while level < nlev and level_size[level] == j + 1:
             for s in range(n):
                 assign[level, s] = arg[s]
-                bounds[0, level, s] = best[s]
-                bounds[1, level, s] = second[s]
+                runner_up[level, s] = second[s]
             level += 1
 
 
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy")
-def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, bounds, vs, cs, sums,
-           contrib, kv, acc, best, second, arg):  # fmt: skip
+def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_up, lower, vs, cs,
+           sums, contrib, planes, kv, acc, best, second, arg):  # fmt: skip
     """Lloyd/Weiszfeld rounds from centres c [k,2,T] until the relative improvement is <= tol
     or max_iter rounds; the best iterate goes to cs[0], its cell masses to kv[BEST_MASS].
     Returns (best risk, start risk, rounds)."""
@@ -145,7 +185,7 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, bounds, 
     slack = vs.dtype.type(floats[1])
     coincident = vs.dtype.type(COINCIDENT)
     inf = vs.dtype.type(np.inf)
-    _assign_all(yt, n, c, t, level_size, assign, bounds, acc, best, second, arg)
+    _assign_all(yt, n, c, t, level_size, assign, runner_up, lower, acc, best, second, arg)
     best_r = np.inf
     init_r = zero
     prev = np.inf
@@ -158,57 +198,42 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, bounds, 
                 sums[j, q] = zero
         for s in range(n):
             vs[COST, s] = zero
-        if it:  # many stale bounds: one vectorised pass beats proposal by proposal
-            stale = 0
-            for lv in range(nlev):
-                for s in range(n):
-                    stale += bounds[0, lv, s] > bounds[1, lv, s] - slack
-            if 3 * stale > n * nlev:
-                _assign_all(yt, n, c, t, level_size, assign, bounds, acc, best, second, arg)
         r = 0.0  # float64 accumulator
         for lv in range(nlev):
             size = level_size[lv]
             omega = vs.dtype.type(level_omega[lv])
             for s in range(n):
-                if bounds[0, lv, s] > bounds[1, lv, s] - slack:  # stale: the exact nearest
-                    near = inf
-                    runner_up = inf
-                    arg_s = 0
-                    for j in range(size):
-                        total = zero
-                        for i in range(t):
-                            dx = c[j, 0, i] - ys[s, 0, i]
-                            dy = c[j, 1, i] - ys[s, 1, i]
-                            total += np.sqrt(dx * dx + dy * dy)
-                        d = total * inv_t
-                        if d < near:
-                            runner_up = near
-                            near = d
-                            arg_s = j
-                        elif d < runner_up:
-                            runner_up = d
-                    assign[lv, s] = arg_s
-                    bounds[1, lv, s] = runner_up
                 j = assign[lv, s]
                 wl = omega * vs[WEIGHT, s]
-                # The loss, and the Weiszfeld sums of the step that follows (same centres,
-                # same assignment): one pass.
-                total = zero
-                for i in range(t):  # this proposal's terms, interleaved (x/d, y/d, 1/d, on)
-                    dx = c[j, 0, i] - ys[s, 0, i]
-                    dy = c[j, 1, i] - ys[s, 1, i]
-                    d = np.sqrt(dx * dx + dy * dy)
-                    total += d
-                    far = d > coincident
-                    inv = wl / d if far else zero
-                    contrib[4 * i] = inv * ys[s, 0, i]
-                    contrib[4 * i + 1] = inv * ys[s, 1, i]
-                    contrib[4 * i + 2] = inv
-                    contrib[4 * i + 3] = zero if far else wl
+                # The loss, and the Weiszfeld terms of the step that follows (same centres,
+                # same assignment) into contrib: one pass.
+                loss = _loss_terms(c, j, ys, s, t, wl, coincident, contrib) * inv_t
+                if loss > runner_up[lv, s] - slack:
+                    # Another centre may be as near (Hamerly's bound fails even with the exact
+                    # distance): the exact nearest, evaluating only the centres whose own
+                    # lower bound does not rule them out.
+                    lower[j, s] = loss
+                    near = loss
+                    arg_s = j
+                    for jj in range(size):
+                        if jj == j or lower[jj, s] > near + slack:
+                            continue
+                        d = _ade(c, jj, ys, s, t) * inv_t
+                        lower[jj, s] = d
+                        if d < near or (d == near and jj < arg_s):
+                            near = d
+                            arg_s = jj
+                    second_lb = inf
+                    for jj in range(size):
+                        if jj != arg_s and lower[jj, s] < second_lb:
+                            second_lb = lower[jj, s]
+                    runner_up[lv, s] = second_lb
+                    if arg_s != j:
+                        j = arg_s
+                        assign[lv, s] = j
+                        loss = _loss_terms(c, j, ys, s, t, wl, coincident, contrib) * inv_t
                 for q in range(4 * t):  # one contiguous add into its centre's sums
                     sums[j, q] += contrib[q]
-                loss = total * inv_t
-                bounds[0, lv, s] = loss
                 r += wl * loss
                 vs[COST, s] += wl * loss
                 kv[USED, j] += wl
@@ -233,22 +258,35 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, bounds, 
                     cs[1, j, d, i] = c[j, d, i]
         # Weiszfeld with the Vardi-Zhang rule: a centre on a proposal moves only as far
         # as the pull of the others beats the weight sitting on it.
+        # Weiszfeld with the Vardi-Zhang rule: a centre on a proposal moves only as far
+        # as the pull of the others beats the weight sitting on it. On planes over all
+        # (centre, step) pairs, where the update vectorises; a step no proposal pulls stays.
         for j in range(k):
             for i in range(t):
-                den = sums[j, 4 * i + 2]
-                if not den > 0:
-                    continue
-                cx = c[j, 0, i]
-                cy = c[j, 1, i]
-                safe = den if den > tiny else tiny
-                px = sums[j, 4 * i] - den * cx
-                py = sums[j, 4 * i + 1] - den * cy
-                pull = np.sqrt(px * px + py * py)
-                stay = one
-                if pull > 0:
-                    stay = min(one, sums[j, 4 * i + 3] / (pull if pull > tiny else tiny))
-                c[j, 0, i] = (one - stay) * (sums[j, 4 * i] / safe) + stay * cx
-                c[j, 1, i] = (one - stay) * (sums[j, 4 * i + 1] / safe) + stay * cy
+                e = j * t + i
+                for q in range(4):
+                    planes[q, e] = sums[j, 4 * i + q]
+                planes[4, e] = c[j, 0, i]
+                planes[5, e] = c[j, 1, i]
+        for e in range(k * t):
+            sx = planes[0, e]
+            sy = planes[1, e]
+            den = planes[2, e]
+            cx = planes[4, e]
+            cy = planes[5, e]
+            safe = den if den > tiny else tiny
+            px = sx - den * cx
+            py = sy - den * cy
+            pull = np.sqrt(px * px + py * py)
+            ratio = planes[3, e] / (pull if pull > tiny else tiny)
+            stay = (ratio if ratio < one else one) if pull > 0 else one
+            moves = den > 0
+            planes[4, e] = (one - stay) * (sx / safe) + stay * cx if moves else cx
+            planes[5, e] = (one - stay) * (sy / safe) + stay * cy if moves else cy
+        for j in range(k):
+            for i in range(t):
+                c[j, 0, i] = planes[4, j * t + i]
+                c[j, 1, i] = planes[5, j * t + i]
         for j in range(k):  # an unused centre jumps onto the costliest proposal
             if kv[USED, j] > 0:
                 continue
@@ -270,10 +308,13 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, bounds, 
         for lv in range(nlev):
             moved_max = zero
             for j in range(level_size[lv]):
-                moved_max = max(moved_max, kv[SCRATCH, j])
+                moved_max = kv[SCRATCH, j] if kv[SCRATCH, j] > moved_max else moved_max
             for s in range(n):
-                bounds[0, lv, s] += kv[SCRATCH, assign[lv, s]]
-                bounds[1, lv, s] -= moved_max
+                runner_up[lv, s] -= moved_max
+        for j in range(k):
+            moved = kv[SCRATCH, j]
+            for s in range(n):
+                lower[j, s] -= moved
         it += 1
     return best_r, init_r, it
 
@@ -297,8 +338,10 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
     cs = np.empty((2, k, 2, t), dtype)  # best iterate, previous centres
     sums = np.empty((k, 4 * t), dtype)  # Weiszfeld sums per step: x/d, y/d, 1/d, coincident
     contrib = np.empty(4 * t, dtype)
+    planes = np.empty((6, k * t), dtype)  # the Weiszfeld step's sums and centres, planar
     kv = np.empty((4, k), dtype)
-    bounds = np.empty((2, nlev, s_count), dtype)  # upper, lower
+    runner_up = np.empty((nlev, s_count), dtype)  # a lower bound on the ADE to the runner-up
+    lower = np.empty((k, s_count), dtype)  # a lower bound on the ADE to each centre
     assign = np.empty((nlev, s_count), np.int64)
     arg = np.empty(s_count, np.int64)
     picks = np.empty(k, np.int64)
@@ -328,8 +371,8 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
                     for i in range(t):
                         c[j, d, i] = ys[picks[j], d, i]
         best_r, init_r, rounds = _lloyd(
-            ys, yt, n, c, level_size, level_omega, ints, floats, assign, bounds, vs, cs, sums,
-            contrib, kv, acc, best, second, arg,
+            ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_up, lower, vs,
+            cs, sums, contrib, planes, kv, acc, best, second, arg,
         )  # fmt: skip
         for j in range(k):
             for i in range(t):
