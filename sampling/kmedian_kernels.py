@@ -8,8 +8,9 @@ definitions as kmedian.py's torch path (greedy on the strided pairwise ADE, ties
 lower index; exact nearest centre per level; one Weiszfeld step per round with Vardi-Zhang;
 relocation; tol; best iterate), equal to it in float64 up to summation order. The nearest
 centre is searched only where a proposal's exact loss is not `slack` below a lower bound on
-its runner-up (Hamerly), and then only over the centres whose own lower bound (Elkan) allows. masses: the cell masses of the returned centres at the level of size k
-(None without one). rounds: the rounds each agent ran.
+its runner-up (Hamerly), and then only over the centres whose own lower bound (Elkan)
+allows. masses: the cell masses of the returned centres at the level of size k (None
+without one). rounds: the rounds each agent ran.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ SCRATCH, USED, MASS, BEST_MASS = range(4)
 
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy", inline="always")
 def _ade(c, j, ys, s, t):
-    """Sum over steps of ||c_j - y_s|| (planar [., 2, T] rows)."""
+    """Sum over steps of ||c_j - y_s|| (planar [., 2, T] rows; y may be centres too)."""
     total = ys.dtype.type(0)
     for i in range(t):
         dx = c[j, 0, i] - ys[s, 0, i]
@@ -257,8 +258,6 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
                 for i in range(t):
                     cs[1, j, d, i] = c[j, d, i]
         # Weiszfeld with the Vardi-Zhang rule: a centre on a proposal moves only as far
-        # as the pull of the others beats the weight sitting on it.
-        # Weiszfeld with the Vardi-Zhang rule: a centre on a proposal moves only as far
         # as the pull of the others beats the weight sitting on it. On planes over all
         # (centre, step) pairs, where the update vectorises; a step no proposal pulls stays.
         for j in range(k):
@@ -299,12 +298,7 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
                     c[j, d, i] = ys[top, d, i]
             vs[COST, top] = zero
         for j in range(k):  # loosen the bounds by how far (ADE) each centre moved
-            moved = zero
-            for i in range(t):
-                dx = c[j, 0, i] - cs[1, j, 0, i]
-                dy = c[j, 1, i] - cs[1, j, 1, i]
-                moved += np.sqrt(dx * dx + dy * dy)
-            kv[SCRATCH, j] = moved * inv_t
+            kv[SCRATCH, j] = _ade(c, j, cs[1], j, t) * inv_t
         for lv in range(nlev):
             moved_max = zero
             for j in range(level_size[lv]):
