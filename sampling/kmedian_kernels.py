@@ -7,10 +7,10 @@ float32/float64 tensors traj [A,S,T,2], weight [A,S] (0 = padding), levels ((siz
 definitions as kmedian.py's torch path (greedy on the strided pairwise ADE, ties to the
 lower index; exact nearest centre per level; one Weiszfeld step per round with Vardi-Zhang;
 relocation; tol; best iterate), equal to it in float64 up to summation order. The nearest
-centre is searched only where a proposal's exact loss is not `slack` below a lower bound on
-its runner-up (Hamerly), and then only over the centres whose own lower bound (Elkan)
-allows. masses: the cell masses of the returned centres at the level of size k (None
-without one). rounds: the rounds each agent ran.
+centre is searched only where a proposal's exact loss is not `slack` below the least lower
+bound of the other centres (Elkan's bounds, one per centre and proposal), and then only over
+the centres whose bound allows. masses: the cell masses of the returned centres at the level
+of size k (None without one). rounds: the rounds each agent ran.
 """
 
 from __future__ import annotations
@@ -210,11 +210,13 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
                 # same assignment) into contrib: one pass.
                 loss = _loss_terms(c, j, ys, s, t, wl, coincident, contrib) * inv_t
                 if loss > runner_up[lv, s] - slack:
-                    # Another centre may be as near (Hamerly's bound fails even with the exact
+                    # Another centre may be as near (its bound fails even against the exact
                     # distance): the exact nearest, evaluating only the centres whose own
-                    # lower bound does not rule them out.
-                    lower[j, s] = loss
-                    near = loss
+                    # lower bound does not rule them out. Every distance it compares comes
+                    # from _ade: _loss_terms sums the same steps in another order, and a tie
+                    # (two equal centres) must stay a tie on any CPU.
+                    near = _ade(c, j, ys, s, t) * inv_t
+                    lower[j, s] = near
                     arg_s = j
                     for jj in range(size):
                         if jj == j or lower[jj, s] > near + slack:
@@ -299,16 +301,21 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
             vs[COST, top] = zero
         for j in range(k):  # loosen the bounds by how far (ADE) each centre moved
             kv[SCRATCH, j] = _ade(c, j, cs[1], j, t) * inv_t
-        for lv in range(nlev):
-            moved_max = zero
-            for j in range(level_size[lv]):
-                moved_max = kv[SCRATCH, j] if kv[SCRATCH, j] > moved_max else moved_max
-            for s in range(n):
-                runner_up[lv, s] -= moved_max
         for j in range(k):
             moved = kv[SCRATCH, j]
             for s in range(n):
                 lower[j, s] -= moved
+        # Each runner-up bound anew, as the least of the other centres' own bounds: tighter
+        # than the last one loosened by the largest move, it leaves ~3x fewer searches.
+        for lv in range(nlev):
+            for s in range(n):
+                acc[s] = inf
+            for j in range(level_size[lv]):
+                for s in range(n):
+                    other = lower[j, s] if assign[lv, s] != j else inf
+                    acc[s] = other if other < acc[s] else acc[s]
+            for s in range(n):
+                runner_up[lv, s] = acc[s]
         it += 1
     return best_r, init_r, it
 
@@ -334,7 +341,7 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
     contrib = np.empty(4 * t, dtype)
     planes = np.empty((6, k * t), dtype)  # the Weiszfeld step's sums and centres, planar
     kv = np.empty((4, k), dtype)
-    runner_up = np.empty((nlev, s_count), dtype)  # a lower bound on the ADE to the runner-up
+    runner_up = np.empty((nlev, s_count), dtype)  # the least bound of the unassigned centres
     lower = np.empty((k, s_count), dtype)  # a lower bound on the ADE to each centre
     assign = np.empty((nlev, s_count), np.int64)
     arg = np.empty(s_count, np.int64)
