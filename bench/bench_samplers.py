@@ -9,7 +9,7 @@ configs); both MBRM solvers also run with backend="torch" beside their default
 backend="auto" (numba on CPU). Proposals are synthetic but realistic
 (tests/fixtures/sampling.py: 12 members x 10 modes around 2-4 route modes). All samplers run
 side by side in one process on the same data and thread setting; ratios come from process
-CPU time. Algorithm 1 agent by agent in a Python loop (autograd, torch.optim.Adam) is timed
+CPU time, the default solver's numba / torch ratio from DEFAULT_PAIRS alternating calls. Algorithm 1 agent by agent in a Python loop (autograd, torch.optim.Adam) is timed
 on a subset (--loop-agents) and scaled linearly to all agents. numba's one-off costs are
 measured in fresh processes on a small input: the first call with an empty cache (compile)
 and the first call of a second process (the cache load).
@@ -41,6 +41,7 @@ from tests.fixtures.sampling import paper_loop, synthetic_proposals  # noqa: E40
 MODES_PER_MEMBER = 10
 EXTRA_CONFIGS = ("oracle", "mbrm_ordered")  # not Table I columns, but timed with its settings
 DEFAULT, PAPER = "mbrm", "mbrm_paper"
+DEFAULT_PAIRS = 5  # alternating numba / torch calls of the default solver, for its ratio
 TORCH = " (backend=torch)"
 COMPILE_SCRIPT = """
 import json, sys, time
@@ -90,6 +91,19 @@ def _time(fn, repeats: int):
         walls.append(time.perf_counter() - wall)
         cpus.append(time.process_time() - cpu)
     return statistics.median(walls), statistics.median(cpus), out
+
+
+def side_by_side(samplers: list, traj, weight, k: int, pairs: int) -> list[list[float]]:
+    """Process CPU seconds of each sampler, called in turn `pairs` times: one row per pair."""
+    rows = []
+    for _ in range(pairs):
+        row = []
+        for sampler in samplers:
+            cpu = time.process_time()
+            sampler(traj, weight, k)
+            row.append(time.process_time() - cpu)
+        rows.append(row)
+    return rows
 
 
 def numba_one_off(dtype: str = "float32") -> dict:
@@ -157,6 +171,15 @@ def run_benchmark(
         )
         log(f"{label:32s} wall {wall:9.2f} s  cpu {cpu:9.2f} s  risk {float(risk.mean()):.4f}")
 
+    # The 8x target's ratio from alternating calls, not from two single timings taken
+    # minutes apart: the shared machine's speed drifts by more than the margin.
+    pairs = side_by_side(
+        [get_sampler(name, **options) for label, name, options in sampler_rows()
+         if label in (DEFAULT, DEFAULT + TORCH)],
+        traj, weight, k, DEFAULT_PAIRS,
+    )  # fmt: skip
+    log(f"{DEFAULT} numba / torch, {DEFAULT_PAIRS} alternating pairs (cpu s): {pairs}")
+
     # Algorithm 1 agent by agent, on a subset, from the same start as paper mode.
     n = min(loop_agents, agents)
     paper_options = dict(load_configs()[PAPER])
@@ -184,7 +207,8 @@ def run_benchmark(
         return by[slow]["cpu_seconds"] / by[fast]["cpu_seconds"]
 
     summary = {
-        "default_torch_over_numba": ratio(DEFAULT + TORCH, DEFAULT),
+        "default_torch_over_numba": statistics.median(slow / fast for fast, slow in pairs),
+        "default_pairs_cpu_seconds": pairs,
         "default_torch_minus_numba_risk": by[DEFAULT + TORCH]["mean_risk"]
         - by[DEFAULT]["mean_risk"],
         "paper_torch_over_numba": ratio(PAPER + TORCH, PAPER),
@@ -278,7 +302,8 @@ def markdown(result: dict) -> str:
         )
     lines += [
         "",
-        f"- default MBRM, numba over torch: {s['default_torch_over_numba']:.1f}x "
+        f"- default MBRM, numba over torch: {s['default_torch_over_numba']:.1f}x, the median "
+        f"of {len(s['default_pairs_cpu_seconds'])} alternating pairs "
         f"(risk torch - numba {s['default_torch_minus_numba_risk']:+.1e})",
         f"- Algorithm 1, numba over torch: {s['paper_torch_over_numba']:.1f}x "
         f"(risk torch - numba {s['paper_torch_minus_numba_risk']:+.1e})",

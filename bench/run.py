@@ -196,6 +196,8 @@ def render(results: dict) -> str:
     lines += ["", f"Peak RSS of the step: {t['_process']['peak_rss_mib']:.0f} MiB.", ""]
     s = results["samplers"]
     cfg, summary, one = s["config"], s["summary"], s["numba_one_off"]
+    pairs = summary["default_pairs_cpu_seconds"]
+    per_pair = [slow / fast for fast, slow in pairs]
     lines += [
         "## Samplers at nuScenes val scale",
         "",
@@ -223,8 +225,9 @@ def render(results: dict) -> str:
     lines += [
         "",
         f"- default MBRM, numba over torch: {summary['default_torch_over_numba']:.1f}x CPU "
-        f"at a risk difference of {summary['default_torch_minus_numba_risk']:+.1e}; target >= 8x, "
-        "|difference| <= 1e-4",
+        f"(median of {len(pairs)} alternating calls of each, per pair "
+        f"{min(per_pair):.1f} to {max(per_pair):.1f}x) at a risk difference of "
+        f"{summary['default_torch_minus_numba_risk']:+.1e}; target >= 8x, |difference| <= 1e-4",
         f"- Algorithm 1, numba over torch: {summary['paper_torch_over_numba']:.1f}x CPU "
         f"(risk difference {summary['paper_torch_minus_numba_risk']:+.1e}); target >= 4x",
         f"- Algorithm 1 / default MBRM: {summary['paper_over_default_numba']:.1f}x on numba, "
