@@ -43,18 +43,21 @@ def check_inputs(
     if (weight < 0).any():
         raise SamplingError(f"weight has a negative value for agent {_first_bad(weight < 0)}")
     valid = weight > 0
-    # A proposal's sum is finite when all its values are (one pass, ~10x cheaper than
-    # isfinite over every value); the rare non-finite sums (also a huge finite proposal
-    # overflowing) are re-checked value by value.
-    suspect = ~torch.isfinite(traj.flatten(2).sum(-1))
-    bad = valid & suspect
-    if bad.any():
-        bad = bad & ~torch.isfinite(traj).flatten(2).all(-1)
-    if bad.any():
-        a, s = (int(v) for v in bad.nonzero()[0])
-        raise SamplingError(
-            f"traj has NaN/inf in proposal {s} of agent {a} (a proposal with non-zero weight)"
-        )
+    # A sum is finite when all its values are (one pass, ~20x cheaper than isfinite over
+    # every value): first per agent, then per proposal of the agents whose sum is not
+    # (NaN padding, a bad value, or a huge finite proposal overflowing), then value by value.
+    agents = (~torch.isfinite(traj.reshape(traj.shape[0], -1).sum(-1))).nonzero()[:, 0]
+    if len(agents):
+        suspect = traj[agents]
+        bad = valid[agents] & ~torch.isfinite(suspect.flatten(2).sum(-1))
+        if bad.any():
+            bad = bad & ~torch.isfinite(suspect).flatten(2).all(-1)
+        if bad.any():
+            a, s = (int(v) for v in bad.nonzero()[0])
+            raise SamplingError(
+                f"traj has NaN/inf in proposal {s} of agent {int(agents[a])} (a proposal with "
+                "non-zero weight)"
+            )
     n_valid = valid.sum(-1)
     short = n_valid < k
     if short.any():
