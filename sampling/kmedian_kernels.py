@@ -61,11 +61,12 @@ def _loss_terms(c, j, ys, s, t, wl, coincident, contrib):
 
 
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy")
-def _greedy(yt, vs, n, t, k, stride, table, picks):
+def _greedy(yt, vs, n, t, k, stride, table, picks, rows, before):
     """Greedy facility location on the pairwise ADE over every stride-th step (yt [2,T,S]
     proposal-minor, first n valid; weights vs[WEIGHT]): k picks into `picks`, each lowering
     sum_s w_s min_j d_sj the most, ties to the lower index. After pick 0 the gains
-    sum_i w_i max(0, nearest_i - d_ij) are updated only where a nearest pick changed."""
+    sum_i w_i max(0, nearest_i - d_ij) are updated only where a nearest pick changed
+    (rows [S] int, before [S]: scratch)."""
     zero = vs.dtype.type(0)
     first = stride - 1 if stride > 1 else 0
     step = stride if stride > 1 else 1
@@ -119,12 +120,20 @@ def _greedy(yt, vs, n, t, k, stride, table, picks):
         vs[COST, arg] = closed
         if p == k - 1:
             break
+        # The proposals the new pick is nearer to, listed without a branch (which one is
+        # nearer is a coin toss to the branch predictor), then their gain updates.
+        changed = 0
         for i in range(n):
             was = vs[NEAREST, i]
             now = table[arg, i]
-            if not now < was:
-                continue
-            vs[NEAREST, i] = now
+            rows[changed] = i
+            before[changed] = was
+            changed += 1 if now < was else 0
+            vs[NEAREST, i] = now if now < was else was
+        for u in range(changed):
+            i = rows[u]
+            was = before[u]
+            now = vs[NEAREST, i]
             wi = vs[WEIGHT, i]
             # max(0, now - d) - max(0, was - d) = max(now, min(d, was)) - was
             for j in range(n):
@@ -366,7 +375,7 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
                     c[j, 0, i] = start[a, j, i, 0]
                     c[j, 1, i] = start[a, j, i, 1]
         else:
-            _greedy(yt, vs, n, t, k, ints[1], table, picks)
+            _greedy(yt, vs, n, t, k, ints[1], table, picks, arg, acc)  # arg, acc: scratch
             for j in range(k):
                 for d in range(2):
                     for i in range(t):
