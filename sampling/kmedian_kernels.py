@@ -310,21 +310,20 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
             vs[COST, top] = zero
         for j in range(k):  # loosen the bounds by how far (ADE) each centre moved
             kv[SCRATCH, j] = _ade(c, j, cs[1], j, t) * inv_t
-        for j in range(k):
-            moved = kv[SCRATCH, j]
-            for s in range(n):
-                lower[j, s] -= moved
         # Each runner-up bound anew, as the least of the other centres' own bounds: tighter
         # than the last one loosened by the largest move, it leaves ~3x fewer searches.
         for lv in range(nlev):
             for s in range(n):
-                acc[s] = inf
-            for j in range(level_size[lv]):
-                for s in range(n):
-                    other = lower[j, s] if assign[lv, s] != j else inf
-                    acc[s] = other if other < acc[s] else acc[s]
+                runner_up[lv, s] = inf
+        for j in range(k):
+            moved = kv[SCRATCH, j]
             for s in range(n):
-                runner_up[lv, s] = acc[s]
+                lower[j, s] -= moved
+            for lv in range(nlev):
+                if j < level_size[lv]:
+                    for s in range(n):
+                        other = lower[j, s] if assign[lv, s] != j else inf
+                        runner_up[lv, s] = other if other < runner_up[lv, s] else runner_up[lv, s]
         it += 1
     return best_r, init_r, it
 
