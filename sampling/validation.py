@@ -36,7 +36,8 @@ def check_inputs(
     weight = weight.to(traj.dtype)
     if traj.device.type == "meta":  # no data to check; shapes only
         return traj, weight
-    if not torch.isfinite(weight).all():
+    weight_sums = weight.sum(-1)  # finite rows have finite weights: the full check only if not
+    if not torch.isfinite(weight_sums).all() and not torch.isfinite(weight).all():
         raise SamplingError(
             f"weight has a non-finite value for agent {_first_bad(~torch.isfinite(weight))}"
         )
@@ -66,7 +67,7 @@ def check_inputs(
             f"k={k} is larger than the {int(n_valid[a])} valid (non-zero weight) proposals "
             f"of agent {a}"
         )
-    off = (weight.sum(-1) - 1).abs() > WEIGHT_SUM_TOLERANCE
+    off = (weight_sums - 1).abs() > WEIGHT_SUM_TOLERANCE
     if off.any():
         a = _first_bad(off)
         raise SamplingError(
