@@ -39,7 +39,6 @@ def _adam_block(first, stop, y, w, start, steps, keep_best, floats, out_c, out_r
     delta = np.empty(k, y.dtype)
     bounds = np.empty((2, s_count), y.dtype)  # upper, lower
     assign = np.empty(s_count, np.int64)
-    diff = np.empty((3, t), y.dtype)  # dx, dy, distance
     for a in range(first, stop):
         n = 0
         for s in range(s_count):
@@ -90,21 +89,21 @@ def _adam_block(first, stop, y, w, start, steps, keep_best, floats, out_c, out_r
                     assign[s] = arg
                     bounds[1, s] = second
                 j = assign[s]
+                # The loss, and its gradient d ADE / d c_t = (c_t - y_t) / (T ||c_t - y_t||)
+                # (0 at a zero distance) into the centre's, in one pass.
+                scale = ws[s] * inv_t
                 total = zero
                 for i in range(t):
-                    diff[0, i] = c[j, 0, i] - ys[s, 0, i]
-                    diff[1, i] = c[j, 1, i] - ys[s, 1, i]
-                    diff[2, i] = np.sqrt(diff[0, i] * diff[0, i] + diff[1, i] * diff[1, i])
-                    total += diff[2, i]
+                    dx = c[j, 0, i] - ys[s, 0, i]
+                    dy = c[j, 1, i] - ys[s, 1, i]
+                    dist = np.sqrt(dx * dx + dy * dy)
+                    total += dist
+                    f = scale / (dist if dist > floor else floor)
+                    state[3, j, 0, i] += dx * f
+                    state[3, j, 1, i] += dy * f
                 loss = total * inv_t
                 bounds[0, s] = loss
                 r += ws[s] * loss
-                # d ADE / d c_t = (c_t - y_t) / (T ||c_t - y_t||); 0 at a zero distance.
-                scale = ws[s] * inv_t
-                for i in range(t):
-                    f = scale / max(diff[2, i], floor)
-                    state[3, j, 0, i] += diff[0, i] * f
-                    state[3, j, 1, i] += diff[1, i] * f
             if not keep_best or r < best_r:
                 best_r = r
                 for j in range(k):
