@@ -36,6 +36,9 @@ def _adam_block(first, stop, y, w, start, steps, keep_best, floats, out_c, out_r
     ws = np.empty(s_count, y.dtype)
     c = np.empty((k, 2, t), y.dtype)
     state = np.empty((5, k, 2, t), y.dtype)  # best, m, v, gradient, previous
+    size = k * 2 * t
+    flat = state.reshape((5, size))  # views of the same memory, one row per state
+    cf = c.reshape(size)
     delta = np.empty(k, y.dtype)
     bounds = np.empty((2, s_count), y.dtype)  # upper, lower
     assign = np.empty(s_count, np.int64)
@@ -64,10 +67,8 @@ def _adam_block(first, stop, y, w, start, steps, keep_best, floats, out_c, out_r
         best_r = inf
         for step in range(steps + 1):
             r = zero
-            for j in range(k):
-                for d in range(2):
-                    for i in range(t):
-                        state[3, j, d, i] = zero
+            for e in range(size):
+                flat[3, e] = zero
             for s in range(n):
                 if bounds[0, s] > bounds[1, s] - slack:  # stale: the exact nearest two
                     best = inf
@@ -106,10 +107,8 @@ def _adam_block(first, stop, y, w, start, steps, keep_best, floats, out_c, out_r
                 r += ws[s] * loss
             if not keep_best or r < best_r:
                 best_r = r
-                for j in range(k):
-                    for d in range(2):
-                        for i in range(t):
-                            state[0, j, d, i] = c[j, d, i]
+                for e in range(size):
+                    flat[0, e] = cf[e]
             if step == steps:
                 break
             # torch.optim.Adam (no weight decay, no amsgrad), step number step + 1.
@@ -117,16 +116,14 @@ def _adam_block(first, stop, y, w, start, steps, keep_best, floats, out_c, out_r
             bias2_sqrt = real(np.sqrt(1.0 - beta2 ** (step + 1)))
             step_size = real(-lr / bias1)
             one_minus_b1, b2, one_minus_b2 = real(1.0 - beta1), real(beta2), real(1.0 - beta2)
-            for j in range(k):
-                for d in range(2):
-                    for i in range(t):
-                        g = state[3, j, d, i]
-                        state[4, j, d, i] = c[j, d, i]
-                        m = state[1, j, d, i] + one_minus_b1 * (g - state[1, j, d, i])
-                        v = state[2, j, d, i] * b2 + one_minus_b2 * g * g
-                        state[1, j, d, i] = m
-                        state[2, j, d, i] = v
-                        c[j, d, i] += step_size * (m / (np.sqrt(v) / bias2_sqrt + eps))
+            for e in range(size):  # over every (centre, coordinate, step) at once
+                g = flat[3, e]
+                flat[4, e] = cf[e]
+                m = flat[1, e] + one_minus_b1 * (g - flat[1, e])
+                v = flat[2, e] * b2 + one_minus_b2 * g * g
+                flat[1, e] = m
+                flat[2, e] = v
+                cf[e] += step_size * (m / (np.sqrt(v) / bias2_sqrt + eps))
             moved_max = zero  # loosen the bounds by how far (ADE) each centre moved
             for j in range(k):
                 total = zero
