@@ -195,6 +195,9 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
     slack = vs.dtype.type(floats[1])
     coincident = vs.dtype.type(COINCIDENT)
     inf = vs.dtype.type(np.inf)
+    flat_sums = sums.reshape(sums.size)  # views over all centres at once
+    flat_c = c.reshape(c.size)
+    flat_cs = cs.reshape((2, c.size))
     _assign_all(yt, n, c, t, level_size, assign, runner_up, lower, acc, best, second, arg)
     best_r = np.inf
     init_r = zero
@@ -204,8 +207,8 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
         for j in range(k):
             kv[USED, j] = zero
             kv[MASS, j] = zero
-            for q in range(4 * t):
-                sums[j, q] = zero
+        for e in range(flat_sums.shape[0]):
+            flat_sums[e] = zero
         for s in range(n):
             vs[COST, s] = zero
         r = 0.0  # float64 accumulator
@@ -258,16 +261,13 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
             best_r = rr
             for j in range(k):
                 kv[BEST_MASS, j] = kv[MASS, j]
-                for d in range(2):
-                    for i in range(t):
-                        cs[0, j, d, i] = c[j, d, i]
+            for e in range(flat_c.shape[0]):
+                flat_cs[0, e] = flat_c[e]
         if it == max_iter or not (prev - rr) > tol * max(abs(np.float64(rr)), 1e-12):
             break
         prev = np.float64(rr)
-        for j in range(k):
-            for d in range(2):
-                for i in range(t):
-                    cs[1, j, d, i] = c[j, d, i]
+        for e in range(flat_c.shape[0]):
+            flat_cs[1, e] = flat_c[e]
         # Weiszfeld with the Vardi-Zhang rule: a centre on a proposal moves only as far
         # as the pull of the others beats the weight sitting on it. On planes over all
         # (centre, step) pairs, where the update vectorises; a step no proposal pulls stays.
