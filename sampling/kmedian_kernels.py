@@ -271,13 +271,15 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
         # Weiszfeld with the Vardi-Zhang rule: a centre on a proposal moves only as far
         # as the pull of the others beats the weight sitting on it. On planes over all
         # (centre, step) pairs, where the update vectorises; a step no proposal pulls stays.
+        for e in range(k * t):  # sums[j, 4i + q] is flat_sums[4e + q], e = j t + i
+            planes[0, e] = flat_sums[4 * e]
+            planes[1, e] = flat_sums[4 * e + 1]
+            planes[2, e] = flat_sums[4 * e + 2]
+            planes[3, e] = flat_sums[4 * e + 3]
         for j in range(k):
             for i in range(t):
-                e = j * t + i
-                for q in range(4):
-                    planes[q, e] = sums[j, 4 * i + q]
-                planes[4, e] = c[j, 0, i]
-                planes[5, e] = c[j, 1, i]
+                planes[4, j * t + i] = c[j, 0, i]
+                planes[5, j * t + i] = c[j, 1, i]
         for e in range(k * t):
             sx = planes[0, e]
             sy = planes[1, e]
