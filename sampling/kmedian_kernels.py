@@ -361,10 +361,11 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
         for s in range(s_count):
             if w[a, s] > 0:
                 for i in range(t):
-                    ys[n, 0, i] = y[a, s, i, 0]
-                    ys[n, 1, i] = y[a, s, i, 1]
-                    yt[0, i, n] = y[a, s, i, 0]
-                    yt[1, i, n] = y[a, s, i, 1]
+                    x, z = y[a, s, i, 0], y[a, s, i, 1]  # loaded once for both copies
+                    ys[n, 0, i] = x
+                    ys[n, 1, i] = z
+                    yt[0, i, n] = x
+                    yt[1, i, n] = z
                 vs[WEIGHT, n] = w[a, s]
                 n += 1
         if n < k:
