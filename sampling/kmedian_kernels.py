@@ -173,7 +173,7 @@ def _assign_all(yt, n, c, t, level_size, assign, runner_up, lower, acc, best, se
             best[s] = d if d < b else b
         while level < nlev and level_size[level] == j + 1:
             for s in range(n):
-                assign[level, s] = arg[s]
+                assign[level, s] = np.int32(arg[s])
                 runner_up[level, s] = second[s]
             level += 1
 
@@ -245,7 +245,7 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
                     runner_up[lv, s] = second_lb
                     if arg_s != j:
                         j = arg_s
-                        assign[lv, s] = j
+                        assign[lv, s] = np.int32(j)
                         loss = _loss_terms(c, j, ys, s, t, wl, coincident, contrib) * inv_t
                 for q in range(4 * t):  # one contiguous add into its centre's sums
                     sums[j, q] += contrib[q]
@@ -319,12 +319,13 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
                 runner_up[lv, s] = inf
         for j in range(k):
             moved = kv[SCRATCH, j]
+            j32 = np.int32(j)
             for s in range(n):
                 lower[j, s] -= moved
             for lv in range(nlev):
                 if j < level_size[lv]:
                     for s in range(n):
-                        other = lower[j, s] if assign[lv, s] != j else inf
+                        other = lower[j, s] if assign[lv, s] != j32 else inf
                         runner_up[lv, s] = other if other < runner_up[lv, s] else runner_up[lv, s]
         it += 1
     return best_r, init_r, it
@@ -353,7 +354,7 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
     kv = np.empty((4, k), dtype)
     runner_up = np.empty((nlev, s_count), dtype)  # the least bound of the unassigned centres
     lower = np.empty((k, s_count), dtype)  # a lower bound on the ADE to each centre
-    assign = np.empty((nlev, s_count), np.int64)
+    assign = np.empty((nlev, s_count), np.int32)  # (32-bit: the bound pass compares 8 at once)
     arg = np.empty(s_count, np.int64)
     picks = np.empty(k, np.int64)
     for a in range(first, stop):
