@@ -293,12 +293,18 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
             ratio = planes[3, e] / (pull if pull > tiny else tiny)
             stay = (ratio if ratio < one else one) if pull > 0 else one
             moves = den > 0
-            planes[4, e] = (one - stay) * (sx / safe) + stay * cx if moves else cx
-            planes[5, e] = (one - stay) * (sy / safe) + stay * cy if moves else cy
+            nx = (one - stay) * (sx / safe) + stay * cx if moves else cx
+            ny = (one - stay) * (sy / safe) + stay * cy if moves else cy
+            planes[4, e] = nx
+            planes[5, e] = ny
+            planes[0, e] = np.sqrt((nx - cx) * (nx - cx) + (ny - cy) * (ny - cy))  # its move
         for j in range(k):
+            total = zero
             for i in range(t):
                 c[j, 0, i] = planes[4, j * t + i]
                 c[j, 1, i] = planes[5, j * t + i]
+                total += planes[0, j * t + i]
+            kv[SCRATCH, j] = total * inv_t  # how far (ADE) the centre moved
         for j in range(k):  # an unused centre jumps onto the costliest proposal
             if kv[USED, j] > 0:
                 continue
@@ -310,7 +316,6 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
                 for i in range(t):
                     c[j, d, i] = ys[top, d, i]
             vs[COST, top] = zero
-        for j in range(k):  # loosen the bounds by how far (ADE) each centre moved
             kv[SCRATCH, j] = _ade(c, j, cs[1], j, t) * inv_t
         # Each runner-up bound anew, as the least of the other centres' own bounds: tighter
         # than the last one loosened by the largest move, it leaves ~3x fewer searches.
