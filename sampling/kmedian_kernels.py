@@ -73,8 +73,9 @@ def _greedy(yt, vs, n, t, k, stride, table, picks, rows, before):
     inv_m = vs.dtype.type(1.0 / len(range(first, t, step)))
     last = first + (t - 1 - first) // step * step  # the last strided step
     for i in range(n):
-        for j in range(n):
-            table[i, j] = zero
+        if first < last:  # one strided step: the pass below starts from nothing
+            for j in range(n):
+                table[i, j] = zero
         for q in range(first, last, step):
             xi = yt[0, q, i]
             yi = yt[1, q, i]
@@ -90,14 +91,16 @@ def _greedy(yt, vs, n, t, k, stride, table, picks, rows, before):
         for j in range(n):
             dx = yt[0, last, j] - xi
             dy = yt[1, last, j] - yi
-            d = (table[i, j] + np.sqrt(dx * dx + dy * dy)) * inv_m
+            d = ((table[i, j] if first < last else zero) + np.sqrt(dx * dx + dy * dy)) * inv_m
             table[i, j] = d
             total += vs[WEIGHT, j] * d
         vs[COST, i] = total
     arg = 0
-    for j in range(1, n):
-        if vs[COST, j] < vs[COST, arg]:
-            arg = j
+    low = vs[COST, 0]
+    for j in range(1, n):  # conditional moves, not branches
+        cost = vs[COST, j]
+        arg = j if cost < low else arg
+        low = cost if cost < low else low
     picks[0] = arg
     if k == 1:
         return
@@ -113,9 +116,11 @@ def _greedy(yt, vs, n, t, k, stride, table, picks, rows, before):
     vs[COST, arg] = closed
     for p in range(1, k):
         arg = 0
+        high = vs[COST, 0]
         for j in range(1, n):
-            if vs[COST, j] > vs[COST, arg]:
-                arg = j
+            gain = vs[COST, j]
+            arg = j if gain > high else arg
+            high = gain if gain > high else high
         picks[p] = arg
         vs[COST, arg] = closed
         if p == k - 1:
