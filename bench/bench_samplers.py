@@ -9,8 +9,9 @@ configs); both MBRM solvers also run with backend="torch" beside their default
 backend="auto" (numba on CPU). Proposals are synthetic but realistic
 (tests/fixtures/sampling.py: 12 members x 10 modes around 2-4 route modes). All samplers run
 side by side in one process on the same data and thread setting; ratios come from process
-CPU time, the default solver's numba / torch ratio from DEFAULT_PAIRS alternating calls. Algorithm 1 agent by agent in a Python loop (autograd, torch.optim.Adam) is timed
-on a subset (--loop-agents) and scaled linearly to all agents. numba's one-off costs are
+CPU time, the default solver's numba / torch ratio from DEFAULT_PAIRS alternating calls.
+Algorithm 1 agent by agent in a Python loop (autograd, torch.optim.Adam) is timed on a
+subset (--loop-agents) and scaled linearly to all agents. numba's one-off costs are
 measured in fresh processes on a small input: the first call with an empty cache (compile)
 and the first call of a second process (the cache load).
 """
