@@ -27,6 +27,9 @@ COINCIDENT = 1e-6  # metres, as kmedian_torch.COINCIDENT
 WEIGHT, COST, NEAREST = range(3)
 # Rows of the per-centre workspace `kv`.
 SCRATCH, USED, MASS, BEST_MASS = range(4)
+# The Weiszfeld terms' row width is a multiple of this (floats): the add into the sums then
+# runs whole iterations of its vector loop (8 lanes x 4), with no scalar remainder.
+SUMS_ALIGN = 32
 
 
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy", inline="always")
@@ -43,7 +46,7 @@ def _ade(c, j, ys, s, t):
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy", inline="always")
 def _loss_terms(c, j, ys, s, t, wl, coincident, contrib):
     """_ade(c, j, ys, s, t), and proposal s's Weiszfeld terms for centre j into contrib
-    [4T], interleaved per step: (x/d, y/d, 1/d, coincident) with weight wl."""
+    [:4T], interleaved per step: (x/d, y/d, 1/d, coincident) with weight wl."""
     zero = ys.dtype.type(0)
     total = zero
     for i in range(t):
@@ -252,7 +255,7 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
                         j = arg_s
                         assign[lv, s] = np.int32(j)
                         loss = _loss_terms(c, j, ys, s, t, wl, coincident, contrib) * inv_t
-                for q in range(4 * t):  # one contiguous add into its centre's sums
+                for q in range(contrib.shape[0]):  # one contiguous add into its centre's sums
                     sums[j, q] += contrib[q]
                 r += wl * loss
                 vs[COST, s] += wl * loss
@@ -276,11 +279,12 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
         # Weiszfeld with the Vardi-Zhang rule: a centre on a proposal moves only as far
         # as the pull of the others beats the weight sitting on it. On planes over all
         # (centre, step) pairs, where the update vectorises; a step no proposal pulls stays.
-        for e in range(k * t):  # sums[j, 4i + q] is flat_sums[4e + q], e = j t + i
-            planes[0, e] = flat_sums[4 * e]
-            planes[1, e] = flat_sums[4 * e + 1]
-            planes[2, e] = flat_sums[4 * e + 2]
-            planes[3, e] = flat_sums[4 * e + 3]
+        for j in range(k):
+            for i in range(t):
+                planes[0, j * t + i] = sums[j, 4 * i]
+                planes[1, j * t + i] = sums[j, 4 * i + 1]
+                planes[2, j * t + i] = sums[j, 4 * i + 2]
+                planes[3, j * t + i] = sums[j, 4 * i + 3]
         for j in range(k):
             for i in range(t):
                 planes[4, j * t + i] = c[j, 0, i]
@@ -358,8 +362,9 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
     second = np.empty(s_count, dtype)
     c = np.empty((k, 2, t), dtype)
     cs = np.empty((2, k, 2, t), dtype)  # best iterate, previous centres
-    sums = np.empty((k, 4 * t), dtype)  # Weiszfeld sums per step: x/d, y/d, 1/d, coincident
-    contrib = np.empty(4 * t, dtype)
+    width = (4 * t + SUMS_ALIGN - 1) // SUMS_ALIGN * SUMS_ALIGN  # 4T and zero padding
+    sums = np.empty((k, width), dtype)  # Weiszfeld sums per step: x/d, y/d, 1/d, coincident
+    contrib = np.zeros(width, dtype)
     planes = np.empty((6, k * t), dtype)  # the Weiszfeld step's sums and centres, planar
     kv = np.empty((4, k), dtype)
     runner_up = np.empty((nlev, s_count), dtype)  # the least bound of the unassigned centres
