@@ -159,7 +159,7 @@ def _assign_all(yt, n, c, t, level_size, assign, runner_up, lower, acc, best, se
     for s in range(n):
         best[s] = inf
         second[s] = inf
-        arg[s] = 0
+        arg[s] = np.int32(0)
     nlev = level_size.shape[0]
     level = 0
     for j in range(level_size[nlev - 1]):
@@ -172,13 +172,17 @@ def _assign_all(yt, n, c, t, level_size, assign, runner_up, lower, acc, best, se
                 dx = yt[0, i, s] - cx
                 dy = yt[1, i, s] - cy
                 acc[s] += np.sqrt(dx * dx + dy * dy)
-        for s in range(n):
+        j32 = np.int32(j)
+        for s in range(n):  # every value loaded first: selects, not (slow) masked stores
             d = acc[s] * inv_t
             lower[j, s] = d
             b = best[s]
-            second[s] = b if d < b else (d if d < second[s] else second[s])
-            arg[s] = j if d < b else arg[s]
-            best[s] = d if d < b else b
+            sc = second[s]
+            a = arg[s]
+            closer = d < b
+            second[s] = b if closer else (d if d < sc else sc)
+            arg[s] = j32 if closer else a
+            best[s] = d if closer else b
         while level < nlev and level_size[level] == j + 1:
             for s in range(n):
                 assign[level, s] = np.int32(arg[s])
@@ -370,7 +374,7 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
     runner_up = np.empty((nlev, s_count), dtype)  # the least bound of the unassigned centres
     lower = np.empty((k, s_count), dtype)  # a lower bound on the ADE to each centre
     assign = np.empty((nlev, s_count), np.int32)  # (32-bit: the bound pass compares 8 at once)
-    arg = np.empty(s_count, np.int64)
+    arg = np.empty(s_count, np.int32)  # (32-bit, as assign: 8 lanes in _assign_all)
     picks = np.empty(k, np.int64)
     for a in range(first, stop):
         n = np.int64(0)  # (not a literal: one compiled signature per helper)
