@@ -75,6 +75,8 @@ def _greedy(yt, vs, n, t, k, stride, table, picks, rows, before):
     step = stride if stride > 1 else 1
     inv_m = vs.dtype.type(1.0 / len(range(first, t, step)))
     last = first + (t - 1 - first) // step * step  # the last strided step
+    for j in range(n):
+        vs[COST, j] = zero
     for i in range(n):
         if first < last:  # one strided step: the pass below starts from nothing
             for j in range(n):
@@ -86,18 +88,17 @@ def _greedy(yt, vs, n, t, k, stride, table, picks, rows, before):
                 dx = yt[0, q, j] - xi
                 dy = yt[1, q, j] - yi
                 table[i, j] += np.sqrt(dx * dx + dy * dy)
-        # The last step with the mean, and candidate i's cost as pick 0 (the table is
-        # symmetric), in the same pass.
+        # The last step with the mean, and proposal i's share of every candidate's cost as
+        # pick 0 (a row update, not a reduction per row), in the same pass.
         xi = yt[0, last, i]
         yi = yt[1, last, i]
-        total = zero
+        wi = vs[WEIGHT, i]
         for j in range(n):
             dx = yt[0, last, j] - xi
             dy = yt[1, last, j] - yi
             d = ((table[i, j] if first < last else zero) + np.sqrt(dx * dx + dy * dy)) * inv_m
             table[i, j] = d
-            total += vs[WEIGHT, j] * d
-        vs[COST, i] = total
+            vs[COST, j] += wi * d
     arg = 0
     low = vs[COST, 0]
     for j in range(1, n):  # conditional moves, not branches
@@ -109,12 +110,14 @@ def _greedy(yt, vs, n, t, k, stride, table, picks, rows, before):
         return
     for i in range(n):
         vs[NEAREST, i] = table[arg, i]
-    for j in range(n):  # row j of the symmetric table is column j
-        total = zero
-        for i in range(n):
-            cut = vs[NEAREST, i] - table[j, i]
-            total += vs[WEIGHT, i] * (cut if cut > zero else zero)
-        vs[COST, j] = total  # now the gain of candidate j
+    for j in range(n):
+        vs[COST, j] = zero  # now the gain of candidate j
+    for i in range(n):  # proposal i's share of every gain: a row update
+        ni = vs[NEAREST, i]
+        wi = vs[WEIGHT, i]
+        for j in range(n):
+            cut = ni - table[i, j]
+            vs[COST, j] += wi * (cut if cut > zero else zero)
     closed = vs.dtype.type(-1e30)  # a picked candidate is closed for good
     vs[COST, arg] = closed
     for p in range(1, k):
