@@ -310,6 +310,11 @@ def test_bad_input_is_refused_clearly():
     few[1] /= few[1].sum()
     with pytest.raises(SamplingError, match="larger than the 3 valid .* of agent 1"):
         sampler(traj, few, 4)
+    # Every proposal valid (the check's fast path): the count is S, for agent 0.
+    with pytest.raises(
+        SamplingError, match=f"larger than the {weight.shape[1]} valid .* of agent 0"
+    ):
+        sampler(traj, weight, weight.shape[1] + 1)
     with pytest.raises(SamplingError, match="weight must be"):
         sampler(traj, weight[:, :-1], 3)
     with pytest.raises(SamplingError, match=r"\[A, S, T, 2\]"):
