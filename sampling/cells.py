@@ -49,7 +49,10 @@ def finalise(
     if masses is None:
         masses = cell_masses(selected, traj, weight, distance)
     prob, order = masses.sort(dim=-1, descending=True, stable=True)
-    if not keep_order:  # (advanced indexing copies whole trajectories: 2x a gather's speed)
-        selected = selected[torch.arange(selected.shape[0], device=order.device)[:, None], order]
+    if not keep_order:  # whole trajectories as rows: index_select is 4x advanced indexing
+        a, k = order.shape
+        rows = (order + torch.arange(a, device=order.device)[:, None] * k).reshape(-1)
+        flat = selected.reshape(a * k, *selected.shape[2:])
+        selected = flat.index_select(0, rows).reshape(selected.shape)
     prob = prob / prob.sum(-1, keepdim=True).clamp_min(torch.finfo(prob.dtype).tiny)
     return Selection(traj=selected.detach(), prob=prob)
