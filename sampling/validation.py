@@ -64,12 +64,17 @@ def check_inputs(
                 f"traj has NaN/inf in proposal {s} of agent {int(agents[a])} (a proposal with "
                 "non-zero weight)"
             )
-    n_valid = None if all_valid else valid.sum(-1)
-    if all_valid and weight.shape[1] < k or not all_valid and (n_valid < k).any():
-        a = 0 if all_valid else _first_bad(n_valid < k)
-        count = weight.shape[1] if all_valid else int(n_valid[a])
+    n_valid = (
+        torch.full(weight.shape[:1], weight.shape[1], device=weight.device)
+        if all_valid
+        else valid.sum(-1)
+    )
+    short = n_valid < k
+    if short.any():
+        a = _first_bad(short)
         raise SamplingError(
-            f"k={k} is larger than the {count} valid (non-zero weight) proposals of agent {a}"
+            f"k={k} is larger than the {int(n_valid[a])} valid (non-zero weight) proposals "
+            f"of agent {a}"
         )
     off = (weight_sums - 1).abs() > WEIGHT_SUM_TOLERANCE
     if off.any():
