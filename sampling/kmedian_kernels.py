@@ -188,7 +188,7 @@ def _assign_all(yt, n, c, t, level_size, assign, runner_up, lower, acc, best, se
             best[s] = d if closer else b
         while level < nlev and level_size[level] == j + 1:
             for s in range(n):
-                assign[level, s] = np.int32(arg[s])
+                assign[level, s] = arg[s]
                 runner_up[level, s] = second[s]
             level += 1
 

@@ -45,8 +45,7 @@ def check_inputs(
     low = weight.min() if weight.numel() else None
     if low is not None and low < 0:
         raise SamplingError(f"weight has a negative value for agent {_first_bad(weight < 0)}")
-    all_valid = low is not None and bool(low > 0)
-    valid = None if all_valid else weight > 0
+    valid = None if low is not None and low > 0 else weight > 0  # None: all are valid
     # A sum is finite when all its values are (one pass, ~20x cheaper than isfinite over
     # every value): first per agent, then per proposal of the agents whose sum is not
     # (NaN padding, a bad value, or a huge finite proposal overflowing), then value by value.
@@ -66,7 +65,7 @@ def check_inputs(
             )
     n_valid = (
         torch.full(weight.shape[:1], weight.shape[1], device=weight.device)
-        if all_valid
+        if valid is None
         else valid.sum(-1)
     )
     short = n_valid < k
@@ -83,7 +82,7 @@ def check_inputs(
             f"weights of agent {a} sum to {float(weight[a].sum()):.6f}, not 1; "
             "normalise each agent's weights (w / (M * P) summed over members)"
         )
-    if not all_valid and not valid.all():
+    if valid is not None and not valid.all():
         traj = torch.where(
             valid[:, :, None, None], traj, torch.zeros((), dtype=traj.dtype, device=traj.device)
         )
