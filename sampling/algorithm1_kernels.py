@@ -15,7 +15,8 @@ import numpy as np
 import torch
 from numba import njit
 
-from sampling.numba_threads import FASTMATH, run_blocks
+from sampling.numba_compile import FASTMATH
+from sampling.numba_threads import run_blocks
 
 BETAS = (0.9, 0.999)
 EPS = 1e-8

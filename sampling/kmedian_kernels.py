@@ -19,7 +19,8 @@ import numpy as np
 import torch
 from numba import njit
 
-from sampling.numba_threads import FASTMATH, run_blocks
+from sampling.numba_compile import FASTMATH, NoAliasCompiler
+from sampling.numba_threads import run_blocks
 from sampling.types import SamplingError
 
 COINCIDENT = 1e-6  # metres, as kmedian_torch.COINCIDENT
@@ -27,9 +28,10 @@ COINCIDENT = 1e-6  # metres, as kmedian_torch.COINCIDENT
 WEIGHT, COST, NEAREST = range(3)
 # Rows of the per-centre workspace `kv`.
 SCRATCH, USED, MASS, BEST_MASS = range(4)
-# The Weiszfeld terms' row width is a multiple of this (floats): the add into the sums then
-# runs whole iterations of its vector loop (8 lanes x 4), with no scalar remainder.
-SUMS_ALIGN = 32
+# The proposal and centre rows and the Weiszfeld terms are zero-padded to a multiple of this
+# many steps: the loss pass then runs whole iterations of its vector loop (2 x 8 lanes);
+# 12 steps ran 3 iterations of its 4-lane remainder. A padded step has d = 0 and adds 0.
+STEP_ALIGN = 16
 
 
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy", inline="always")
@@ -44,26 +46,27 @@ def _ade(c, j, ys, s, t):
 
 
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy", inline="always")
-def _loss_terms(c, j, ys, s, t, wl, coincident, contrib):
-    """_ade(c, j, ys, s, t), and proposal s's Weiszfeld terms for centre j into contrib
-    [:4T], interleaved per step: (x/d, y/d, 1/d, coincident) with weight wl."""
+def _loss_terms(c, j, ys, s, width, wl, coincident, terms):
+    """_ade(c, j, ys, s, .) over all `width` (padded) steps, and proposal s's Weiszfeld terms
+    for centre j, one planar row each: terms = (x/d, y/d, 1/d, coincident) with weight wl."""
     zero = ys.dtype.type(0)
+    term_x, term_y, term_inv, term_co = terms
     total = zero
-    for i in range(t):
+    for i in range(width):
         dx = c[j, 0, i] - ys[s, 0, i]
         dy = c[j, 1, i] - ys[s, 1, i]
         d = np.sqrt(dx * dx + dy * dy)
         total += d
         far = d > coincident
         inv = wl / d if far else zero
-        contrib[4 * i] = inv * ys[s, 0, i]
-        contrib[4 * i + 1] = inv * ys[s, 1, i]
-        contrib[4 * i + 2] = inv
-        contrib[4 * i + 3] = zero if far else wl
+        term_x[i] = inv * ys[s, 0, i]
+        term_y[i] = inv * ys[s, 1, i]
+        term_inv[i] = inv
+        term_co[i] = zero if far else wl
     return total
 
 
-@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy", pipeline_class=NoAliasCompiler)
 def _greedy(yt, vs, n, t, k, stride, table, picks, rows, before):
     """Greedy facility location on the pairwise ADE over every stride-th step (yt [2,T,S]
     proposal-minor, first n valid; weights vs[WEIGHT]): k picks into `picks`, each lowering
@@ -152,7 +155,7 @@ def _greedy(yt, vs, n, t, k, stride, table, picks, rows, before):
                 vs[COST, j] += wi * ((d if d > now else now) - was)
 
 
-@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy", pipeline_class=NoAliasCompiler)
 def _assign_all(yt, n, c, t, level_size, assign, runner_up, lower, acc, best, second, arg):
     """Exact nearest and second-nearest centre (ADE, ties to the lower index) of every
     proposal at every level into assign and runner_up, and every distance into lower,
@@ -193,13 +196,14 @@ def _assign_all(yt, n, c, t, level_size, assign, runner_up, lower, acc, best, se
             level += 1
 
 
-@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy", pipeline_class=NoAliasCompiler)
 def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_up, lower, vs, cs,
-           sums, contrib, planes, kv, acc, best, second, arg):  # fmt: skip
-    """Lloyd/Weiszfeld rounds from centres c [k,2,T] until the relative improvement is <= tol
-    or max_iter rounds; the best iterate goes to cs[0], its cell masses to kv[BEST_MASS].
-    Returns (best risk, start risk, rounds)."""
-    k, t = c.shape[0], c.shape[2]
+           sums, terms, planes, kv, acc, best, second, arg):  # fmt: skip
+    """Lloyd/Weiszfeld rounds from centres c [k,2,W] (W: T zero-padded) until the relative
+    improvement is <= tol or max_iter rounds; the best iterate goes to cs[0], its cell masses
+    to kv[BEST_MASS]. sums: 4 planar [k,W] rows of the Weiszfeld sums, terms: 4 [W] rows of
+    one proposal's terms (_loss_terms). Returns (best risk, start risk, rounds)."""
+    k, t, width = c.shape[0], yt.shape[1], c.shape[2]
     nlev = level_size.shape[0]
     mass_level, max_iter = ints[0], ints[2]
     tol = floats[0]
@@ -210,7 +214,7 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
     slack = vs.dtype.type(floats[1])
     coincident = vs.dtype.type(COINCIDENT)
     inf = vs.dtype.type(np.inf)
-    flat_sums = sums.reshape(sums.size)  # views over all centres at once
+    sum_x, sum_y, sum_inv, sum_co = sums
     flat_c = c.reshape(c.size)
     flat_cs = cs.reshape((2, c.size))
     _assign_all(yt, n, c, t, level_size, assign, runner_up, lower, acc, best, second, arg)
@@ -222,8 +226,8 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
         for j in range(k):
             kv[USED, j] = zero
             kv[MASS, j] = zero
-        for e in range(flat_sums.shape[0]):
-            flat_sums[e] = zero
+        for row in sums:
+            row[:] = zero
         for s in range(n):
             vs[COST, s] = zero
         r = 0.0  # float64 accumulator
@@ -234,8 +238,8 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
                 j = assign[lv, s]
                 wl = omega * vs[WEIGHT, s]
                 # The loss, and the Weiszfeld terms of the step that follows (same centres,
-                # same assignment) into contrib: one pass.
-                loss = _loss_terms(c, j, ys, s, t, wl, coincident, contrib) * inv_t
+                # same assignment) into terms: one pass.
+                loss = _loss_terms(c, j, ys, s, width, wl, coincident, terms) * inv_t
                 if loss > runner_up[lv, s] - slack:
                     # Another centre may be as near (its bound fails even against the exact
                     # distance): the exact nearest, evaluating only the centres whose own
@@ -261,9 +265,13 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
                     if arg_s != j:
                         j = arg_s
                         assign[lv, s] = np.int32(j)
-                        loss = _loss_terms(c, j, ys, s, t, wl, coincident, contrib) * inv_t
-                for q in range(contrib.shape[0]):  # one contiguous add into its centre's sums
-                    sums[j, q] += contrib[q]
+                        loss = _loss_terms(c, j, ys, s, width, wl, coincident, terms) * inv_t
+                term_x, term_y, term_inv, term_co = terms
+                for i in range(width):  # into its centre's sums
+                    sum_x[j, i] += term_x[i]
+                    sum_y[j, i] += term_y[i]
+                    sum_inv[j, i] += term_inv[i]
+                    sum_co[j, i] += term_co[i]
                 r += wl * loss
                 vs[COST, s] += wl * loss
                 kv[USED, j] += wl
@@ -286,12 +294,10 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
         # Weiszfeld with the Vardi-Zhang rule: a centre on a proposal moves only as far
         # as the pull of the others beats the weight sitting on it. On planes over all
         # (centre, step) pairs, where the update vectorises; a step no proposal pulls stays.
-        for j in range(k):
-            for i in range(t):
-                planes[0, j * t + i] = sums[j, 4 * i]
-                planes[1, j * t + i] = sums[j, 4 * i + 1]
-                planes[2, j * t + i] = sums[j, 4 * i + 2]
-                planes[3, j * t + i] = sums[j, 4 * i + 3]
+        for q in range(4):
+            for j in range(k):
+                for i in range(t):
+                    planes[q, j * t + i] = sums[q][j, i]
         for j in range(k):
             for i in range(t):
                 planes[4, j * t + i] = c[j, 0, i]
@@ -352,7 +358,8 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
     return best_r, init_r, it
 
 
-@njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy")
+@njit(cache=True, nogil=True, fastmath=FASTMATH, error_model="numpy",
+      pipeline_class=NoAliasCompiler)  # fmt: skip
 def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, ints, floats,
                  out_c, out_r, out_r0, out_mass, out_rounds):  # fmt: skip
     """Agents [first, stop), one workspace for all of them."""
@@ -360,18 +367,22 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
     k = out_c.shape[1]
     nlev = level_size.shape[0]
     dtype = y.dtype
-    ys = np.empty((s_count, 2, t), dtype)  # valid proposals, planar (x over time, y ...)
+    width = (t + STEP_ALIGN - 1) // STEP_ALIGN * STEP_ALIGN  # T and zero padding
+    ys = np.zeros((s_count, 2, width), dtype)  # valid proposals, planar (x over time, y ...)
     yt = np.empty((2, t, s_count), dtype)  # the same, proposal-minor
     table = np.empty((s_count, s_count), dtype)
     vs = np.empty((3, s_count), dtype)
     acc = np.empty(s_count, dtype)
     best = np.empty(s_count, dtype)
     second = np.empty(s_count, dtype)
-    c = np.empty((k, 2, t), dtype)
-    cs = np.empty((2, k, 2, t), dtype)  # best iterate, previous centres
-    width = (4 * t + SUMS_ALIGN - 1) // SUMS_ALIGN * SUMS_ALIGN  # 4T and zero padding
-    sums = np.empty((k, width), dtype)  # Weiszfeld sums per step: x/d, y/d, 1/d, coincident
-    contrib = np.zeros(width, dtype)
+    c = np.zeros((k, 2, width), dtype)
+    cs = np.zeros((2, k, 2, width), dtype)  # best iterate, previous centres
+    # The Weiszfeld sums per centre and step and one proposal's terms: x/d, y/d, 1/d and
+    # coincident weight, each its own array (the passes over them then vectorise).
+    sums = (np.empty((k, width), dtype), np.empty((k, width), dtype),
+            np.empty((k, width), dtype), np.empty((k, width), dtype))  # fmt: skip
+    terms = (np.empty(width, dtype), np.empty(width, dtype), np.empty(width, dtype),
+             np.empty(width, dtype))  # fmt: skip
     planes = np.empty((6, k * t), dtype)  # the Weiszfeld step's sums and centres, planar
     kv = np.empty((4, k), dtype)
     runner_up = np.empty((nlev, s_count), dtype)  # the least bound of the unassigned centres
@@ -407,7 +418,7 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
                         c[j, d, i] = ys[picks[j], d, i]
         best_r, init_r, rounds = _lloyd(
             ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_up, lower, vs,
-            cs, sums, contrib, planes, kv, acc, best, second, arg,
+            cs, sums, terms, planes, kv, acc, best, second, arg,
         )  # fmt: skip
         for j in range(k):
             for i in range(t):

@@ -13,9 +13,6 @@ from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
-# LLVM fast-math flags of every kernel: reassociation lets sums over time vectorise, FMA
-# contraction is allowed; no nnan/ninf (infinity is a sentinel) and exact division.
-FASTMATH = {"nsz", "contract", "reassoc"}
 BLOCK_AGENTS = 32  # agents per call: one workspace each, enough blocks to balance threads
 
 

@@ -209,3 +209,28 @@ def test_runs_without_a_c_compiler(tmp_path):
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip() == "ok"
+
+
+def test_noalias_compiler_marks_array_arguments_noalias():
+    """The k-median kernel's vector loops rely on it: without noalias its multi-array passes
+    stay scalar (same results, ~12% slower), which no other test would notice."""
+    from numba import njit
+
+    from sampling.numba_compile import NoAliasCompiler
+
+    def add(out, a):
+        for i in range(a.shape[0]):
+            out[i] += a[i]
+
+    plain, marked = njit(add), njit(add, pipeline_class=NoAliasCompiler)
+    out, a = torch.zeros(4, dtype=torch.float64).numpy(), torch.ones(4, dtype=torch.float64).numpy()
+    for fn in (plain, marked):
+        fn(out, a)
+    assert out.tolist() == [2.0] * 4
+
+    def noalias_args(fn):
+        (ir,) = fn.inspect_llvm().values()
+        head = next(line for line in ir.splitlines() if line.startswith("define") and "add" in line)
+        return head.count("noalias")
+
+    assert noalias_args(marked) > noalias_args(plain)
