@@ -28,7 +28,7 @@ COINCIDENT = 1e-6  # metres, as kmedian_torch.COINCIDENT
 WEIGHT, COST, NEAREST = range(3)
 # Rows of the per-centre workspace `kv`.
 SCRATCH, USED, MASS, BEST_MASS = range(4)
-# The proposal and centre rows and the Weiszfeld terms are zero-padded to a multiple of this
+# The proposal and centre rows and the Weiszfeld sums are zero-padded to a multiple of this
 # many steps: the loss pass then runs whole iterations of its vector loop (2 x 8 lanes);
 # 12 steps ran 3 iterations of its 4-lane remainder. A padded step has d = 0 and adds 0.
 STEP_ALIGN = 16
@@ -46,11 +46,12 @@ def _ade(c, j, ys, s, t):
 
 
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy", inline="always")
-def _loss_terms(c, j, ys, s, width, wl, coincident, terms):
+def _loss_sums(c, j, ys, s, width, wl, coincident, sums):
     """_ade(c, j, ys, s, .) over all `width` (padded) steps, and proposal s's Weiszfeld terms
-    for centre j, one planar row each: terms = (x/d, y/d, 1/d, coincident) with weight wl."""
+    for centre j, with weight wl, added into centre j's rows of the planar sums (x/d, y/d,
+    1/d, coincident weight). With -wl it takes them out again (to rounding)."""
     zero = ys.dtype.type(0)
-    term_x, term_y, term_inv, term_co = terms
+    sum_x, sum_y, sum_inv, sum_co = sums
     total = zero
     for i in range(width):
         dx = c[j, 0, i] - ys[s, 0, i]
@@ -59,10 +60,10 @@ def _loss_terms(c, j, ys, s, width, wl, coincident, terms):
         total += d
         far = d > coincident
         inv = wl / d if far else zero
-        term_x[i] = inv * ys[s, 0, i]
-        term_y[i] = inv * ys[s, 1, i]
-        term_inv[i] = inv
-        term_co[i] = zero if far else wl
+        sum_x[j, i] += inv * ys[s, 0, i]
+        sum_y[j, i] += inv * ys[s, 1, i]
+        sum_inv[j, i] += inv
+        sum_co[j, i] += zero if far else wl
     return total
 
 
@@ -198,11 +199,11 @@ def _assign_all(yt, n, c, t, level_size, assign, runner_up, lower, acc, best, se
 
 @njit(cache=True, fastmath=FASTMATH, error_model="numpy", pipeline_class=NoAliasCompiler)
 def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_up, lower, vs, cs,
-           sums, terms, planes, kv, acc, best, second, arg):  # fmt: skip
+           sums, kv, acc, best, second, arg):  # fmt: skip
     """Lloyd/Weiszfeld rounds from centres c [k,2,W] (W: T zero-padded) until the relative
     improvement is <= tol or max_iter rounds; the best iterate goes to cs[0], its cell masses
-    to kv[BEST_MASS]. sums: 4 planar [k,W] rows of the Weiszfeld sums, terms: 4 [W] rows of
-    one proposal's terms (_loss_terms). Returns (best risk, start risk, rounds)."""
+    to kv[BEST_MASS]. sums: the Weiszfeld sums, 4 planar [k,W] arrays (_loss_sums).
+    Returns (best risk, start risk, rounds)."""
     k, t, width = c.shape[0], yt.shape[1], c.shape[2]
     nlev = level_size.shape[0]
     mass_level, max_iter = ints[0], ints[2]
@@ -238,13 +239,14 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
                 j = assign[lv, s]
                 wl = omega * vs[WEIGHT, s]
                 # The loss, and the Weiszfeld terms of the step that follows (same centres,
-                # same assignment) into terms: one pass.
-                loss = _loss_terms(c, j, ys, s, width, wl, coincident, terms) * inv_t
+                # same assignment) into its centre's sums: one pass. The rare proposal whose
+                # search below finds another centre takes them out again.
+                loss = _loss_sums(c, j, ys, s, width, wl, coincident, sums) * inv_t
                 if loss > runner_up[lv, s] - slack:
                     # Another centre may be as near (its bound fails even against the exact
                     # distance): the exact nearest, evaluating only the centres whose own
                     # lower bound does not rule them out. Every distance it compares comes
-                    # from _ade: _loss_terms sums the same steps in another order, and a tie
+                    # from _ade: _loss_sums sums the same steps in another order, and a tie
                     # (two equal centres) must stay a tie on any CPU.
                     near = _ade(c, j, ys, s, t) * inv_t
                     lower[j, s] = near
@@ -263,15 +265,10 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
                             second_lb = lower[jj, s]
                     runner_up[lv, s] = second_lb
                     if arg_s != j:
+                        _loss_sums(c, j, ys, s, width, -wl, coincident, sums)
                         j = arg_s
                         assign[lv, s] = np.int32(j)
-                        loss = _loss_terms(c, j, ys, s, width, wl, coincident, terms) * inv_t
-                term_x, term_y, term_inv, term_co = terms
-                for i in range(width):  # into its centre's sums
-                    sum_x[j, i] += term_x[i]
-                    sum_y[j, i] += term_y[i]
-                    sum_inv[j, i] += term_inv[i]
-                    sum_co[j, i] += term_co[i]
+                        loss = _loss_sums(c, j, ys, s, width, wl, coincident, sums) * inv_t
                 r += wl * loss
                 vs[COST, s] += wl * loss
                 kv[USED, j] += wl
@@ -292,40 +289,28 @@ def _lloyd(ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_u
         for e in range(flat_c.shape[0]):
             flat_cs[1, e] = flat_c[e]
         # Weiszfeld with the Vardi-Zhang rule: a centre on a proposal moves only as far
-        # as the pull of the others beats the weight sitting on it. On planes over all
-        # (centre, step) pairs, where the update vectorises; a step no proposal pulls stays.
-        for q in range(4):
-            for j in range(k):
-                for i in range(t):
-                    planes[q, j * t + i] = sums[q][j, i]
-        for j in range(k):
-            for i in range(t):
-                planes[4, j * t + i] = c[j, 0, i]
-                planes[5, j * t + i] = c[j, 1, i]
-        for e in range(k * t):
-            sx = planes[0, e]
-            sy = planes[1, e]
-            den = planes[2, e]
-            cx = planes[4, e]
-            cy = planes[5, e]
-            safe = den if den > tiny else tiny
-            px = sx - den * cx
-            py = sy - den * cy
-            pull = np.sqrt(px * px + py * py)
-            ratio = planes[3, e] / (pull if pull > tiny else tiny)
-            stay = (ratio if ratio < one else one) if pull > 0 else one
-            moves = den > 0
-            nx = (one - stay) * (sx / safe) + stay * cx if moves else cx
-            ny = (one - stay) * (sy / safe) + stay * cy if moves else cy
-            planes[4, e] = nx
-            planes[5, e] = ny
-            planes[0, e] = np.sqrt((nx - cx) * (nx - cx) + (ny - cy) * (ny - cy))  # its move
+        # as the pull of the others beats the weight sitting on it; a step no proposal
+        # pulls stays.
         for j in range(k):
             total = zero
-            for i in range(t):
-                c[j, 0, i] = planes[4, j * t + i]
-                c[j, 1, i] = planes[5, j * t + i]
-                total += planes[0, j * t + i]
+            for i in range(width):  # padded steps: no pull (den = 0), they stay at 0
+                sx = sum_x[j, i]
+                sy = sum_y[j, i]
+                den = sum_inv[j, i]
+                cx = c[j, 0, i]
+                cy = c[j, 1, i]
+                safe = den if den > tiny else tiny
+                px = sx - den * cx
+                py = sy - den * cy
+                pull = np.sqrt(px * px + py * py)
+                ratio = sum_co[j, i] / (pull if pull > tiny else tiny)
+                stay = (ratio if ratio < one else one) if pull > 0 else one
+                moves = den > 0
+                nx = (one - stay) * (sx / safe) + stay * cx if moves else cx
+                ny = (one - stay) * (sy / safe) + stay * cy if moves else cy
+                c[j, 0, i] = nx
+                c[j, 1, i] = ny
+                total += np.sqrt((nx - cx) * (nx - cx) + (ny - cy) * (ny - cy))
             kv[SCRATCH, j] = total * inv_t  # how far (ADE) the centre moved
         for j in range(k):  # an unused centre jumps onto the costliest proposal
             if kv[USED, j] > 0:
@@ -377,13 +362,10 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
     second = np.empty(s_count, dtype)
     c = np.zeros((k, 2, width), dtype)
     cs = np.zeros((2, k, 2, width), dtype)  # best iterate, previous centres
-    # The Weiszfeld sums per centre and step and one proposal's terms: x/d, y/d, 1/d and
-    # coincident weight, each its own array (the passes over them then vectorise).
+    # The Weiszfeld sums per centre and step: x/d, y/d, 1/d and coincident weight, each its
+    # own array (the passes over them then vectorise).
     sums = (np.empty((k, width), dtype), np.empty((k, width), dtype),
             np.empty((k, width), dtype), np.empty((k, width), dtype))  # fmt: skip
-    terms = (np.empty(width, dtype), np.empty(width, dtype), np.empty(width, dtype),
-             np.empty(width, dtype))  # fmt: skip
-    planes = np.empty((6, k * t), dtype)  # the Weiszfeld step's sums and centres, planar
     kv = np.empty((4, k), dtype)
     runner_up = np.empty((nlev, s_count), dtype)  # the least bound of the unassigned centres
     lower = np.empty((k, s_count), dtype)  # a lower bound on the ADE to each centre
@@ -418,7 +400,7 @@ def _solve_block(first, stop, y, w, start, has_start, level_size, level_omega, i
                         c[j, d, i] = ys[picks[j], d, i]
         best_r, init_r, rounds = _lloyd(
             ys, yt, n, c, level_size, level_omega, ints, floats, assign, runner_up, lower, vs,
-            cs, sums, terms, planes, kv, acc, best, second, arg,
+            cs, sums, kv, acc, best, second, arg,
         )  # fmt: skip
         for j in range(k):
             for i in range(t):
