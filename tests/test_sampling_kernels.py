@@ -8,9 +8,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from numba import njit
 
 from sampling import SamplingError, algorithm1_kernels, kmedian_kernels, numba_threads
 from sampling.mbrm import MBRM
+from sampling.numba_compile import NoAliasCompiler
 from sampling.risk import BOUND_SLACK, gather_traj
 from sampling.validation import check_inputs
 from tests.fixtures.sampling import synthetic_proposals
@@ -212,11 +214,9 @@ def test_runs_without_a_c_compiler(tmp_path):
 
 
 def test_noalias_compiler_marks_array_arguments_noalias():
-    """The k-median kernel's vector loops rely on it: without noalias its multi-array passes
-    stay scalar (same results, ~12% slower), which no other test would notice."""
-    from numba import njit
-
-    from sampling.numba_compile import NoAliasCompiler
+    """The k-median kernel's vector loops rely on it: without noalias its passes over the
+    planar sums stay scalar (same results, 1.9x the kernel time), which no other test would
+    notice."""
 
     def add(out, a):
         for i in range(a.shape[0]):
