@@ -31,6 +31,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from common.entry import program
 from common.errors import SettingError, UsageError
 from common.locks import LOCK_FILE, FolderLock
+from common.scale import chosen_scale
 from common.settings import PathsConfig, build, check_settings, setting, typed
 from data.cache.format import sha256_file
 from data.config import DataConfig
@@ -70,6 +71,8 @@ class ModelConfig:
 
     name: str = MISSING
     max_epochs: int = setting(MISSING, ge=1)
+    batch_size: int = setting(64, ge=1)
+    scale: str = setting("demo", choices=("demo", "official"))
     module: dict[str, Any] = MISSING
 
 
@@ -152,6 +155,8 @@ def config_changes(member_dir: Path, cfg: DictConfig) -> list[str]:
 
 def check_config(cfg: DictConfig) -> None:
     """Types and ranges of every setting (TrainConfig, ModelConfig, ModuleConfig), one line."""
+    if "scale" in cfg.model:  # first: every ${by_scale:...} setting depends on it
+        chosen_scale(cfg)
     check_settings(cfg, TrainConfig)
     decoder, epochs = cfg.model.get("decoder"), cfg.model.get("epochs")
     if isinstance(epochs, DictConfig) and decoder not in epochs:  # before ${...decoder} resolves

@@ -11,7 +11,9 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from common.errors import UsageError
+from common.scale import register as register_scale_resolver
 
+register_scale_resolver()  # ${by_scale:DEMO,OFFICIAL} in configs/model/*.yaml
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 

@@ -18,6 +18,8 @@ extra_callbacks: []  # Lightning callbacks as {_target_: ...} dicts
 
 paths:
   root: artifacts
+data:
+  batch_size: ${model.batch_size}  # the model's (its scale's); data.batch_size=N still wins
 member_dir: ${paths.root}/members/${model.name}/${variant.name}/seed=${seed}
 
 hydra:

@@ -21,9 +21,10 @@ import torch
 from torch import nn
 
 import metrics
+from common.settings import setting
 from data.batch import SceneBatch
 from models.errors import ModelError, NonFiniteLossError
-from models.settings import plain, read_groups
+from models.settings import plain, read, read_groups
 
 # (name, metric class, k) logged on validation and test epochs.
 LOGGED_METRICS = (
@@ -52,6 +53,22 @@ def chosen(family: str, decoder: str, choices: Mapping[str, Any]) -> Any:
             f"{', '.join(choices)} (xy: the family's own decoder, path: the lane-path ablation)"
         )
     return choices[decoder]
+
+
+SCHEDULES = ("cosine", "step", "constant")
+
+
+@dataclass
+class ScheduleSettings:
+    """The learning rate over the fit (``model.module.<decoder>.schedule``): ``cosine``
+    decays per step to ``eta_min_ratio``·lr at the last step (0: to zero); ``step`` multiplies
+    it by ``gamma`` every ``step_epochs`` epochs (the official PGP: 10 and 0.5); ``constant``
+    keeps it."""
+
+    kind: str = setting("cosine", choices=SCHEDULES)
+    eta_min_ratio: float = setting(0.05, ge=0, le=1)
+    step_epochs: int = setting(10, ge=1)
+    gamma: float = setting(0.5, gt=0, le=1)
 
 
 @dataclass(frozen=True)
@@ -175,11 +192,19 @@ class MemberModule(L.LightningModule):
         optimizer = torch.optim.AdamW(
             self.parameters(), lr=lr, weight_decay=self.hparams.weight_decay
         )
-        # Cosine decay over the whole fit; Lightning knows the length once training starts.
+        settings = read(ScheduleSettings, self.hparams.get("schedule"), "schedule")
+        if settings.kind == "step":
+            schedule = torch.optim.lr_scheduler.StepLR(
+                optimizer, step_size=settings.step_epochs, gamma=settings.gamma
+            )
+            return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule}}
+        if settings.kind == "constant":
+            return optimizer
+        # Cosine over the whole fit; Lightning knows the length once training starts.
         total = self.trainer.estimated_stepping_batches if self._trainer is not None else 1000
         total = max(int(total), 1) if math.isfinite(total) else 1000  # max_epochs=-1: no horizon
         schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
-            optimizer, T_max=total, eta_min=0.05 * lr
+            optimizer, T_max=total, eta_min=settings.eta_min_ratio * lr
         )
         return {
             "optimizer": optimizer,
@@ -231,11 +256,13 @@ class FamilyMember(MemberModule):
         lr: float = 3e-3,
         weight_decay: float = 0.0,
         dropout: float = 0.0,
+        schedule: Mapping[str, Any] | None = None,
         own: Mapping[str, Any] | None = None,
         **groups: Mapping[str, Any] | None,
     ):
         design = chosen(self.FAMILY, decoder, self.DESIGNS)
         where = f"model.module.{decoder}"
+        schedule = plain(read(ScheduleSettings, schedule, f"{where}.schedule"))
         unknown = sorted(set(groups) - set(design.groups))
         if unknown:
             raise ModelError(
@@ -251,6 +278,7 @@ class FamilyMember(MemberModule):
                 lr=lr,
                 weight_decay=weight_decay,
                 dropout=dropout,
+                schedule=schedule,
                 **(own or {}),
                 **{name: plain(group) for name, group in settings.items()},
             )

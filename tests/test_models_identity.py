@@ -5,15 +5,16 @@ computed before the restructure (written by tests/fixtures/members_before.py fro
 bbb3276): its fresh weights (seed 0) and, with every parameter perturbed, its outputs,
 losses and gradients on one tiny-world batch, with and without dropout. Here the same
 members are built by today's code (the old flat options grouped as today's settings) and
-the old weights are loaded under today's names (WEIGHT_NAMES: the name mapping); every
-number must come out bit for bit. Where the CPU's kernels differ from the fixture's
-(another SIMD level), traj, prob and losses are compared to float tolerance and the
-digests of the other fields are not compared.
+the old weights are loaded under today's names (WEIGHT_NAMES: the name mapping). With
+MBRM_EXACT_MODELS=1 on the fixture's kind of CPU every number must come out bit for bit;
+otherwise traj, prob and losses are compared to float tolerance and the digests of the
+other fields are not compared (see Compare).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import pytest
@@ -29,7 +30,15 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 FIXTURE = Path(__file__).parent / "fixtures" / "members_before.pt"
 FAMILIES = {"lapred": lapred, "pgp": pgp, "laformer": laformer}
-MEMBERS = [f"{family}-{decoder}" for family in FAMILIES for decoder in ("xy", "path")]
+# Issue 25 changed the families' own (xy) members on purpose: their losses and parts now
+# follow the official code (docs/members.md); tests/test_models_pinned.py pins them.
+CHANGED_ON_PURPOSE = {"lapred-xy", "pgp-xy", "laformer-xy"}
+MEMBERS = [
+    f"{family}-{decoder}"
+    for family in FAMILIES
+    for decoder in ("xy", "path")
+    if f"{family}-{decoder}" not in CHANGED_ON_PURPOSE
+]
 TOP_LEVEL = ("num_modes", "hidden", "lr", "weight_decay", "dropout", "aggregator")
 # Old option names that a settings group now spells differently.
 OPTION_NAMES = {
@@ -145,11 +154,13 @@ def old_weights(before: dict, member: str) -> dict[str, torch.Tensor]:
 
 
 class Compare:
-    """Bit for bit on the fixture's kind of CPU; elsewhere to float tolerance (tensors) and
-    not at all (digests)."""
+    """Bit for bit only where asked (MBRM_EXACT_MODELS=1, on the fixture's machine); else to
+    float tolerance (tensors) and not at all (digests): CPUs of the same SIMD level (an
+    Intel and an AMD, both AVX2) already differ in the last bits."""
 
     def __init__(self, before: dict):
-        self.exact = before["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+        same_kind = before["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+        self.exact = same_kind and os.environ.get("MBRM_EXACT_MODELS") == "1"
 
     def tensor(self, new: torch.Tensor, old: torch.Tensor, what: str) -> None:
         if self.exact:

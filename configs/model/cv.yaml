@@ -1,5 +1,6 @@
 name: cv             # used in member paths
 decoder: cv          # no learned decoder: the constant-velocity rollout
+batch_size: 64
 max_epochs: 1        # nothing is fitted; one pass lets Lightning validate and checkpoint
 module:
   _target_: models.constant_velocity.ConstantVelocity

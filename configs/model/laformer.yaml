@@ -1,7 +1,9 @@
 name: laformer       # used in member paths
+scale: demo          # demo: CPU demo settings; official: the official repository's (${by_scale:DEMO,OFFICIAL} below)
 decoder: xy          # xy: LAformer's Laplace GRU decoder + refinement; path: the lane-path ablation
 epochs: {xy: 4, path: 8}  # training length per decoder on the demo world, CPU
 max_epochs: ${model.epochs.${model.decoder}}
+batch_size: ${by_scale:64,64}  # training batch (train.yaml passes it to data.batch_size)
 module:
   _target_: models.laformer.build   # models/laformer/member.py: LAformerMember, parts chosen by decoder
   decoder: ${model.decoder}

@@ -1,7 +1,9 @@
 name: lapred         # used in member paths
+scale: demo          # demo: CPU demo settings; official: the official repository's (${by_scale:DEMO,OFFICIAL} below)
 decoder: xy          # xy: LaPred's own K mode heads of xy; path: the lane-path ablation
 epochs: {xy: 8, path: 12}  # training length per decoder on the demo world, CPU
 max_epochs: ${model.epochs.${model.decoder}}
+batch_size: ${by_scale:64,64}  # training batch (train.yaml passes it to data.batch_size)
 module:
   _target_: models.lapred.build   # models/lapred/member.py: LaPredMember, parts chosen by decoder
   decoder: ${model.decoder}

@@ -1,8 +1,10 @@
 name: pgp            # used in member paths
+scale: demo          # demo: CPU demo settings; official: the official repository's (${by_scale:DEMO,OFFICIAL} below)
 decoder: xy          # xy: PGP's latent-variable xy decoder + k-means; path: the lane-path ablation
 aggregator: kmeans   # samples -> modes at inference: kmeans (PGP's own) or mbrm (xy decoder)
 epochs: {xy: 4, path: 12}  # training length per decoder on the demo world, CPU
 max_epochs: ${model.epochs.${model.decoder}}
+batch_size: ${by_scale:64,64}  # training batch (train.yaml passes it to data.batch_size)
 module:
   _target_: models.pgp.build   # models/pgp/member.py: PGPMember, parts chosen by decoder
   decoder: ${model.decoder}
