@@ -47,7 +47,7 @@ format: setup
 # lane-path decoder ablation (its own world copy and 2 seeds a family under artifacts/path).
 SELECTOR_POOL := [predictions/val/3x_pgp.json,predictions/val/3x_lapred.json,predictions/val/3x_laformer.json,devkit/val/cv_preds.json]
 extras: demo
-	$(PY) -m data.synthetic.baselines --dataroot artifacts/worlds/demo-seed0
+	$(PY) -m data.synthetic.devkit_baselines --dataroot artifacts/worlds/demo-seed0
 	$(PY) -m data.synthetic.stats --dataroot artifacts/worlds/demo-seed0 --out artifacts/results/world_stats/results.json
 	$(PY) evaluate.py experiment=paper_sensitivity force=true
 	$(PY) evaluate.py experiment=map_risk force=true

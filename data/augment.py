@@ -22,7 +22,7 @@ def _negate(x: torch.Tensor, cols: list[int]) -> torch.Tensor:
 
 
 def flip_sample(data):
-    """Mirror one HeteroData sample (from ``data.scene.record_to_hetero``) in place."""
+    """Mirror one HeteroData sample (from ``data.sample_graph.record_to_hetero``) in place."""
     agent_cols = [AGENT_X, AGENT_YAW_RATE]
     data.hist = _negate(data.hist, agent_cols)
     data.gt = _negate(data.gt, [0])

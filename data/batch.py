@@ -92,7 +92,7 @@ class SceneBatch:
 
     @classmethod
     def from_hetero(cls, batch) -> SceneBatch:
-        """The typed view of a PyG ``Batch`` of samples made by ``data.scene.record_to_hetero``.
+        """The typed view of a PyG ``Batch`` of samples made by ``data.sample_graph.record_to_hetero``.
 
         PyG has already offset each ``edge_index`` by the node counts of earlier samples,
         so the edge indices here are global row ids of ``agents`` / ``lanes``.

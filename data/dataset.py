@@ -14,7 +14,7 @@ from data.batch import SceneBatch
 from data.cache.format import unpack_record
 from data.config import SampleSettings
 from data.lane_graph import MapTable
-from data.scene import record_to_hetero
+from data.sample_graph import record_to_hetero
 
 # Built samples, per process and per cached split (keyed by its folder and shard checksums):
 # building one (lanes into the agent frame, vectors, labels) costs ~3 ms, more than a

@@ -33,10 +33,10 @@ class ShardedBatches(Sampler):
 
 
 class _TokenScenes(Dataset):
-    """Samples read from the dataroot by token (data.scenes.SceneReader), not from a cache."""
+    """Samples read from the dataroot by token (data.scene_reader.SceneReader), not from a cache."""
 
     def __init__(self, reader, tokens: list[str]):
-        from data.scene import record_to_hetero
+        from data.sample_graph import record_to_hetero
 
         self.tokens, self.samples = list(tokens), []
         for token in tokens:  # read up front: a bad token fails before any forward
@@ -63,7 +63,7 @@ def predict_loader(
     if tokens is None:
         dataset = datamodule.dataset(split)
     else:
-        from data.scenes import SceneReader
+        from data.scene_reader import SceneReader
 
         if len(set(tokens)) != len(tokens):
             raise EnsembleError("tokens names a target twice: list each token once")

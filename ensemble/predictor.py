@@ -251,7 +251,7 @@ class EnsemblePredictor(L.LightningModule):
     ) -> EnsembleOutput:
         """The forecast of one agent at one sample of any devkit-loadable dataroot, read with
         the datamodule's feature code and the members' sample settings."""
-        from data.scenes import SceneReader
+        from data.scene_reader import SceneReader
 
         key = (str(Path(dataroot).resolve()), version)
         if key not in self._readers:

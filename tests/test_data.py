@@ -23,7 +23,7 @@ from data.datamodule import NuScenesDataModule
 from data.dataset import collate_scenes
 from data.devkit import check_dataroot, load_map, split_tokens
 from data.errors import DataError
-from data.scene import vector_labels
+from data.sample_graph import vector_labels
 
 
 @pytest.fixture(scope="module")

@@ -156,7 +156,7 @@ def test_ddp_two_cpu_processes_give_the_same_submission(root, tmp_path):
 def test_one_scene_through_the_devkit(root, datamodule):
     """predict_scene reads a token with the cache's feature code: the same record as the
     cache holds, and k global trajectories with descending probabilities."""
-    from data.scenes import SceneReader
+    from data.scene_reader import SceneReader
 
     dataset = datamodule.dataset("val")
     cached = dataset.record(3)

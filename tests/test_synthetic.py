@@ -233,7 +233,7 @@ def test_devkit_baselines_and_ground_truth_on_road(tiny_world, helper):
 
 @pytest.mark.slow
 def test_baseline_metrics_official_config(tiny_world):
-    from data.synthetic.baselines import baseline_metrics, main
+    from data.synthetic.devkit_baselines import baseline_metrics, main
 
     res = baseline_metrics(tiny_world, "val")
     cv, phys, gt = res["ConstantVelocityHeading"], res["PhysicsOracle"], res["GroundTruth"]
@@ -319,7 +319,7 @@ def test_interrupted_run_leaves_no_world(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_demo_multimodality_and_baselines(tmp_path):
     """The demo world: >= 30% of val targets have oracle endpoints in >= 2 groups > 5 m apart."""
-    from data.synthetic.baselines import baseline_metrics
+    from data.synthetic.devkit_baselines import baseline_metrics
 
     root = generate_world(tmp_path / "demo", "demo", 0)
     z = np.load(root / "oracle" / "val.npz")

@@ -51,7 +51,7 @@ def lateral_offsets(dataroot: str | Path, split: str = "val", resolution: float 
     from nuscenes.prediction import PredictHelper
     from scipy.spatial import cKDTree
 
-    from data.synthetic.baselines import split_tokens
+    from data.synthetic.devkit_baselines import split_tokens
     from data.synthetic.world import VERSION
 
     root = Path(dataroot)

@@ -1,6 +1,6 @@
 """The devkit's physics baselines and official metrics on a dataroot's prediction split.
 
-python -m data.synthetic.baselines --dataroot DIR [--split val]
+python -m data.synthetic.devkit_baselines --dataroot DIR [--split val]
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ from data.dataset import collate_scenes
 from data.errors import DataError, SampleError
 from data.features import DevkitReader, SampleBuilder
 from data.lane_graph import MapTable
-from data.scene import record_to_hetero
+from data.sample_graph import record_to_hetero
 
 
 class SceneReader:
