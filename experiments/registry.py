@@ -8,7 +8,7 @@ them. configs/experiment/<name>.yaml holds the experiment's settings (``name: <n
 - ``findings(results) -> dict``: what the rows show (orderings, best settings, the
   paper's numbers beside ours), written into results.json as ``findings``;
 - ``markdown(results) -> str``: its table and findings as markdown, written into
-  results.json as ``markdown`` (the README block of its results: tools/readme.py).
+  results.json as ``markdown`` (the document block of its results: tools/readme.py).
 
 Optionally ``READS_POOL = True``: the experiment reads evaluate.py's ``pool=`` (a list of
 prediction files; experiments.config.check_pool requires it there and refuses it elsewhere).

@@ -1,8 +1,9 @@
-"""README.md's result blocks, filled from the small result files committed under docs/results/.
+"""The result blocks of README.md and docs/results.md, filled from the small result files
+committed under docs/results/.
 
     python -m tools.readme --collect artifacts   # copy the runs' results into docs/results/, render
-    python -m tools.readme                       # render README.md from docs/results/
-    python -m tools.readme --check               # exit 1 when README.md differs from the render
+    python -m tools.readme                       # render both documents from docs/results/
+    python -m tools.readme --check               # exit 1 when a document differs from the render
 
 A block is ``<!-- results:NAME from SOURCE -->`` ... ``<!-- /results:NAME -->``: what lies
 between the markers is the ``markdown`` of docs/results/NAME.json, which its program wrote
@@ -10,6 +11,12 @@ into its results (an experiment's table and findings, a report). ``--collect ROO
 ROOT/SOURCE (a result folder's results.json, or a .json file) to docs/results/NAME.json,
 without the run's config and member paths. This file knows no result: a new block is a new
 pair of markers.
+
+A block may show a view of that markdown instead, given after SOURCE as ``key=a,b``
+options: ``columns=`` keeps these table columns (tables lacking one are left out),
+``rows=`` the table rows whose first cell is one of these, ``lines=`` the bullet lines whose
+first word is one of these (a view shows no other line outside its tables). A value holds
+no spaces. The README's headline is such a view of the table in docs/results.md.
 """
 
 from __future__ import annotations
@@ -21,16 +28,29 @@ import sys
 from pathlib import Path
 
 from common.errors import UsageError
+from common.markdown import table
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
+DOCUMENTS = (README, REPO / "docs" / "results.md")
 RESULTS = REPO / "docs" / "results"
-BLOCK = re.compile(r"(<!-- results:(\w+) from (\S+) -->\n)(.*?)(<!-- /results:\2 -->)", re.S)
+BLOCK = re.compile(
+    r"(<!-- results:(\w+) from (\S+)((?: \w+=\S+)*) -->\n)(.*?)(<!-- /results:\2 -->)", re.S
+)
+VIEW_KEYS = ("columns", "rows", "lines")
 
 
 def blocks(text: str) -> dict[str, str]:
-    """NAME -> SOURCE of every block of ``text``."""
-    return {match.group(2): match.group(3) for match in BLOCK.finditer(text)}
+    """NAME -> SOURCE of every block of ``text``; a NAME given two sources is refused."""
+    found: dict[str, str] = {}
+    for match in BLOCK.finditer(text):
+        name, source = match.group(2), match.group(3)
+        if found.setdefault(name, source) != source:
+            raise UsageError(
+                f"block results:{name} comes from both {found[name]} and {source}: "
+                "give one source, or name the second block differently"
+            )
+    return found
 
 
 def load(name: str, results_dir: Path = RESULTS) -> dict:
@@ -48,18 +68,63 @@ def load(name: str, results_dir: Path = RESULTS) -> dict:
     return results
 
 
+def options(text: str, name: str) -> dict[str, list[str]]:
+    """The view options of a block's opening marker (`` key=a,b`` after its SOURCE)."""
+    found = dict(option.split("=", 1) for option in text.split())
+    unknown = sorted(set(found) - set(VIEW_KEYS))
+    if unknown:
+        raise UsageError(
+            f"block results:{name} has unknown option {unknown[0]}=: use {', '.join(VIEW_KEYS)}"
+        )
+    return {key: value.split(",") for key, value in found.items()}
+
+
+def cells(line: str) -> list[str]:
+    return [cell.strip() for cell in line.strip().strip("|").split("|")]
+
+
+def view(markdown: str, keep: dict[str, list[str]]) -> str:
+    """The part of ``markdown`` that ``keep`` (a block's options) names."""
+    out: list[str] = []
+    lines = markdown.splitlines()
+    i = 0
+    while i < len(lines):
+        if not lines[i].startswith("|"):
+            words = lines[i].split()
+            if words[:1] == ["-"] and len(words) > 1 and words[1] in keep.get("lines", []):
+                out.append(lines[i])
+            i += 1
+            continue
+        end = i
+        while end < len(lines) and lines[end].startswith("|"):
+            end += 1
+        header, rule, rows = cells(lines[i]), cells(lines[i + 1]), lines[i + 2 : end]
+        columns = keep.get("columns", header)
+        if set(columns) <= set(header):
+            picked = [header.index(c) for c in columns]
+            rows = [cells(r) for r in rows]
+            rows = [r for r in rows if "rows" not in keep or r[0] in keep["rows"]]
+            align = "".join("r" if rule[c].endswith(":") else "l" for c in picked)
+            out += ["", table(columns, ([r[c] for c in picked] for r in rows), align), ""]
+        i = end
+    return re.sub(r"\n{3,}", "\n\n", "\n".join(out)).strip("\n")
+
+
 def render(text: str, results_dir: Path = RESULTS) -> str:
-    """``text`` (README.md's content) with every results block filled from its file."""
+    """``text`` (a document's content) with every results block filled from its file."""
 
     def fill(match: re.Match) -> str:
-        body = load(match.group(2), results_dir)["markdown"].rstrip()
-        return f"{match.group(1)}{body}\n{match.group(5)}"
+        name = match.group(2)
+        body = load(name, results_dir)["markdown"].rstrip()
+        if match.group(4):
+            body = view(body, options(match.group(4), name))
+        return f"{match.group(1)}{body}\n{match.group(6)}"
 
     return BLOCK.sub(fill, text)
 
 
 def strip(results: dict) -> dict:
-    """What the README needs of a results.json: no config, no member file paths."""
+    """What the documents need of a results.json: no config, no member file paths."""
     keep = {k: v for k, v in results.items() if k not in ("config", "members", "pairs")}
     members = results.get("members")
     if members and all(isinstance(m, str) for m in members):  # the diversity report's names
@@ -92,23 +157,27 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m tools.readme", description=__doc__.split("\n")[0]
     )
     parser.add_argument("--collect", metavar="ROOT", type=Path, help="paths.root of the runs")
-    parser.add_argument("--check", action="store_true", help="exit 1 when README.md is stale")
+    parser.add_argument("--check", action="store_true", help="exit 1 when a document is stale")
     args = parser.parse_args(argv)
-    text = README.read_text()
+    texts = {doc: doc.read_text() for doc in DOCUMENTS}
     if args.collect:
-        for path in collect(args.collect, text):
+        for path in collect(args.collect, "\n".join(texts.values())):
             print(f"readme: {path}")
-    rendered = render(text)
-    if args.check:
-        if rendered != text:
-            print("readme: README.md differs from docs/results/: run python -m tools.readme")
-            return 1
-        return 0
-    if rendered != text:
-        tmp = README.with_suffix(".md.tmp")
-        tmp.write_text(rendered)
-        tmp.replace(README)
-        print("readme: README.md re-rendered")
+    stale = []
+    for doc, text in texts.items():
+        rendered = render(text)
+        if rendered == text:
+            continue
+        stale.append(doc.relative_to(REPO))
+        if not args.check:
+            tmp = doc.with_suffix(".md.tmp")
+            tmp.write_text(rendered)
+            tmp.replace(doc)
+            print(f"readme: {doc.relative_to(REPO)} re-rendered")
+    if args.check and stale:
+        names = ", ".join(map(str, stale))
+        print(f"readme: {names} out of date with docs/results/: run python -m tools.readme")
+        return 1
     return 0
 
 
