@@ -88,6 +88,10 @@ def test_a_view_keeps_the_named_columns_rows_and_bullets(tmp_path):
     assert whole["one"] == markdown  # no options: the whole markdown
     with pytest.raises(UsageError, match="unknown option colums="):
         render(text.replace("columns", "colums"), tmp_path)
+    with pytest.raises(UsageError, match="columns=a,c keeps nothing"):
+        render(text.replace("columns=a,who", "columns=a,c"), tmp_path)  # a renamed column
+    with pytest.raises(UsageError, match="lines=Best keeps nothing"):
+        render(text.replace("lines=Lowest", "lines=Best"), tmp_path)
 
 
 def test_a_block_name_with_two_sources_is_refused():

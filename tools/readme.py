@@ -83,9 +83,11 @@ def cells(line: str) -> list[str]:
     return [cell.strip() for cell in line.strip().strip("|").split("|")]
 
 
-def view(markdown: str, keep: dict[str, list[str]]) -> str:
-    """The part of ``markdown`` that ``keep`` (a block's options) names."""
+def view(markdown: str, keep: dict[str, list[str]], name: str = "view") -> str:
+    """The part of ``markdown`` that ``keep`` (a block's options) names; an option that
+    keeps nothing (a renamed column, a row or bullet no longer there) is refused."""
     out: list[str] = []
+    shown = {"columns": 0, "rows": 0, "lines": 0}
     lines = markdown.splitlines()
     i = 0
     while i < len(lines):
@@ -93,6 +95,7 @@ def view(markdown: str, keep: dict[str, list[str]]) -> str:
             words = lines[i].split()
             if words[:1] == ["-"] and len(words) > 1 and words[1] in keep.get("lines", []):
                 out.append(lines[i])
+                shown["lines"] += 1
             i += 1
             continue
         end = i
@@ -106,7 +109,15 @@ def view(markdown: str, keep: dict[str, list[str]]) -> str:
             rows = [r for r in rows if "rows" not in keep or r[0] in keep["rows"]]
             align = "".join("r" if rule[c].endswith(":") else "l" for c in picked)
             out += ["", table(columns, ([r[c] for c in picked] for r in rows), align), ""]
+            shown["columns"] += 1
+            shown["rows"] += len(rows)
         i = end
+    empty = [key for key in keep if not shown[key]]
+    if empty:
+        raise UsageError(
+            f"block results:{name}: {empty[0]}={','.join(keep[empty[0]])} keeps nothing of "
+            "its markdown: name what its tables and bullets hold"
+        )
     return re.sub(r"\n{3,}", "\n\n", "\n".join(out)).strip("\n")
 
 
@@ -117,7 +128,7 @@ def render(text: str, results_dir: Path = RESULTS) -> str:
         name = match.group(2)
         body = load(name, results_dir)["markdown"].rstrip()
         if match.group(4):
-            body = view(body, options(match.group(4), name))
+            body = view(body, options(match.group(4), name), name)
         return f"{match.group(1)}{body}\n{match.group(6)}"
 
     return BLOCK.sub(fill, text)
