@@ -61,7 +61,8 @@ class ModeDecoder(nn.Module):
         residual = self.heads(joint).view(B, K, T, 2) * POSITION_SCALE
         traj = constant_velocity(batch).unsqueeze(1) + residual
 
-        past = (batch.hist[..., :2] * batch.hist_mask.unsqueeze(-1)).flatten(1) / POSITION_SCALE
+        # The mode's shape and the target's past, both in metres here and scaled once below.
+        past = (batch.hist[..., :2] * batch.hist_mask.unsqueeze(-1)).flatten(1)
         shape = torch.cat([traj.detach().flatten(2), past.unsqueeze(1).expand(B, K, -1)], -1)
         score_in = torch.cat(
             [

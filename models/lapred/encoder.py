@@ -17,7 +17,8 @@ import torch
 from torch import nn
 
 from common.settings import setting
-from data.batch import SceneBatch
+from data.batch import CANDIDATE_POINTS, SceneBatch
+from models.errors import ModelError
 from models.lane_path import CUE_FEATURES, path_cues, project, straight_path
 from models.layers import (
     MLP,
@@ -31,9 +32,29 @@ from models.layers import (
 LANE_CUES = CUE_FEATURES + 1  # path_cues + the target's lateral offset from the lane
 
 
+def unread_points(points: int, kernel: int, stride: int) -> int:
+    """How many of ``points`` no window of a Conv1d (``kernel``, ``stride``, padding
+    kernel // 2, as ConvLSTMEncoder's) reaches."""
+    pad = kernel // 2
+    windows = (points + 2 * pad - kernel) // stride + 1
+    read = {i * stride - pad + k for i in range(windows) for k in range(kernel)}
+    return sum(p not in read for p in range(points))
+
+
 @dataclass
 class EncoderSettings:
     lane_stride: int = setting(4, ge=1)  # conv stride over the 50 candidate points
+    # Conv width over the lane points; null: the narrowest odd width of at least 3 whose
+    # windows reach every point at this stride (3 at stride 2, 5 at stride 4).
+    lane_kernel: int | None = setting(None, ge=1)
+
+    def kernel(self) -> int:
+        if self.lane_kernel is not None:
+            return self.lane_kernel
+        width = 3
+        while unread_points(CANDIDATE_POINTS, width, self.lane_stride):
+            width += 2
+        return width
 
 
 @dataclass
@@ -45,13 +66,22 @@ class LaneEncoding:
 
 
 class _Encoders(nn.Module):
-    """The three conv + LSTM encoders: target history, lane points (x, y, dx, dy; the
-    strided convolution shortens the 50-point sequence), the nearest agent along a lane."""
+    """The three conv + LSTM encoders: target history, lane points (x, y, dx, dy; a strided
+    convolution may shorten the 50-point sequence, its windows still covering every point),
+    the nearest agent along a lane."""
 
     def __init__(self, hidden: int, dropout: float, settings: EncoderSettings):
         super().__init__()
+        kernel, stride = settings.kernel(), settings.lane_stride
+        unread = unread_points(CANDIDATE_POINTS, kernel, stride)
+        if unread:
+            raise ModelError(
+                f"LaPred encoder: lane_kernel={kernel} at lane_stride={stride} leaves {unread} "
+                f"of the {CANDIDATE_POINTS} lane points outside every conv window: widen "
+                "model.module.<decoder>.encoder.lane_kernel or set it to null"
+            )
         self.target_enc = ConvLSTMEncoder(6, hidden)
-        self.lane_enc = ConvLSTMEncoder(4, hidden, stride=settings.lane_stride)
+        self.lane_enc = ConvLSTMEncoder(4, hidden, kernel=kernel, stride=stride)
         self.lane_agent_enc = ConvLSTMEncoder(6, hidden)
         self.enc_drop = maybe_dropout(dropout)
 

@@ -3,8 +3,9 @@ the named terms.
 
 Contract: ``loss(batch, out) -> {term: scalar}`` with "loss" the weighted sum that is
 optimised. ``LaPredLoss`` (xy) is LaPred's: winner-takes-all smooth L1 on the mode with
-the closest endpoint, mode classification on the mode with the least squared error,
-lane classification on the lane attention and the off-lane term. ``LaPredPathLoss`` is the
+the closest endpoint (summed over x and y, averaged over the steps), mode classification
+on the mode with the least squared error, lane classification on the lane attention and
+the off-lane term, both skipping LaPred's "no lane" samples. ``LaPredPathLoss`` is the
 lane-path ablation's: the same four ideas over (lane, head) pairs, the right lanes being
 every candidate the ground truth follows.
 """
@@ -18,10 +19,26 @@ import torch.nn.functional as F
 
 from common.settings import setting
 from data.batch import SceneBatch
-from models.lane_path import best_pair, right_lane_nll, right_lanes
+from models.lane_path import best_pair, project, right_lane_nll, right_lanes
 from models.lapred.decoder_path import LaPredPathOutput
 from models.lapred.decoder_xy import LaPredOutput
 from models.layers import pick_mode, weighted_sum
+
+
+def lane_labelled(batch: SceneBatch, lane_radius: float) -> torch.Tensor:
+    """[B] bool: samples whose lane label counts. LaPred labels "no lane" a target with no
+    lane within ``lane_radius`` of its current position; the data labels every sample, so
+    that case is read from the candidates: no valid one passes within the radius of the
+    origin (the target now). A label outside the valid candidates never counts either."""
+    B, C = batch.cand_mask.shape
+    label = batch.cand_label.clamp(0, C - 1)
+    labelled = (batch.cand_label >= 0) & (batch.cand_label < C) & pick_mode(batch.cand_mask, label)
+    rows_b, rows_c = batch.cand_mask.nonzero(as_tuple=True)  # only the valid candidates
+    lanes = batch.cand[rows_b, rows_c]
+    _, offset = project(lanes, lanes.new_zeros(len(lanes), 2))  # the target to each polyline
+    near = torch.zeros_like(labelled)
+    near[rows_b[offset.abs() <= lane_radius]] = True
+    return labelled & near
 
 
 @dataclass
@@ -30,6 +47,7 @@ class LaPredLoss:
     w_mode: float = setting(1.0, ge=0)  # mode classification (CE on the least squared error)
     w_lane: float = setting(0.3, ge=0)  # lane classification (lane attention on cand_label)
     w_offlane: float = setting(1.0, ge=0)  # further from the labelled lane than the truth
+    lane_radius: float = setting(5.0, gt=0)  # m: no candidate this close: "no lane" (skipped)
 
     def __call__(self, batch: SceneBatch, out: LaPredOutput) -> dict[str, torch.Tensor]:
         gt = batch.gt
@@ -38,13 +56,12 @@ class LaPredLoss:
         # classification target the one with the least squared error overall.
         winner = err[:, :, -1].norm(dim=-1).argmin(dim=1)
         best = pick_mode(out.traj, winner)
-        regression = F.smooth_l1_loss(best, gt)  # metres, 1 m knee
+        # Smooth L1 (metres, 1 m knee) summed over x and y, averaged over the steps.
+        regression = F.smooth_l1_loss(best, gt, reduction="none").sum(-1).mean()
         mode = F.cross_entropy(out.mode_logits, err.square().sum((2, 3)).argmin(dim=1))
 
-        B, C = batch.cand_mask.shape
-        label = batch.cand_label.clamp(0, C - 1)
-        labelled = (batch.cand_label >= 0) & (batch.cand_label < C)
-        labelled = labelled & pick_mode(batch.cand_mask, label)
+        labelled = lane_labelled(batch, self.lane_radius)
+        label = batch.cand_label.clamp(0, batch.cand_mask.shape[1] - 1)
         if labelled.any():
             lane = F.cross_entropy(out.lane_logits[labelled], label[labelled])
             # Off-lane: the regressed mode may not be further from the labelled lane than
@@ -56,12 +73,7 @@ class LaPredLoss:
         else:
             lane = offlane = best.sum() * 0.0
         terms = dict(regression=regression, mode=mode, lane=lane, offlane=offlane)
-        terms["loss"] = (
-            self.w_regression * regression
-            + self.w_mode * mode
-            + self.w_lane * lane
-            + self.w_offlane * offlane
-        )
+        terms["loss"] = weighted_sum(terms, self)
         return terms
 
 
