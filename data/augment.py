@@ -4,10 +4,12 @@ and why only training flips: data/README.md), and the (seed, epoch) sampler that
 
 from __future__ import annotations
 
-import copy
+from dataclasses import replace
 
 import torch
 from torch.utils.data import Dataset, Sampler
+
+from data.batch import SceneSample
 
 # feature columns
 AGENT_X, AGENT_YAW_RATE = 0, 4
@@ -21,20 +23,22 @@ def _negate(x: torch.Tensor, cols: list[int]) -> torch.Tensor:
     return x * sign
 
 
-def flip_sample(data):
-    """Mirror one HeteroData sample (from ``data.scene.record_to_hetero``) in place."""
+def flip_sample(sample: SceneSample) -> SceneSample:
+    """The mirror of one sample (a new one: samples are shared and read-only)."""
     agent_cols = [AGENT_X, AGENT_YAW_RATE]
-    data.hist = _negate(data.hist, agent_cols)
-    data.gt = _negate(data.gt, [0])
-    data.cand = _negate(data.cand, [0])
-    data.cand_agent = _negate(data.cand_agent, agent_cols)
-    data["agent"].x = _negate(data["agent"].x, agent_cols)
-    data["lane"].x = _negate(data["lane"].x, [LANE_X, LANE_YAW])
-    vec = _negate(data["vector"].x, [VEC_X, VEC_YAW])
+    vec = _negate(sample.vec, [VEC_X, VEC_YAW])
     perm = torch.arange(vec.shape[-1])
     perm[VEC_LEFT], perm[VEC_RIGHT] = VEC_RIGHT, VEC_LEFT
-    data["vector"].x = vec[..., perm]
-    return data
+    return replace(
+        sample,
+        hist=_negate(sample.hist, agent_cols),
+        gt=_negate(sample.gt, [0]),
+        cand=_negate(sample.cand, [0]),
+        cand_agent=_negate(sample.cand_agent, agent_cols),
+        agents=_negate(sample.agents, agent_cols),
+        lanes=_negate(sample.lanes, [LANE_X, LANE_YAW]),
+        vec=vec[..., perm],
+    )
 
 
 class RandomFlip(Dataset):
@@ -44,7 +48,7 @@ class RandomFlip(Dataset):
     def __init__(self, dataset: Dataset, prob: float):
         self.dataset = dataset
         self.prob = float(prob)
-        # A sample's mirror never changes: made once, then handed out as shallow copies
+        # A sample's mirror never changes: made once, then shared like the sample itself
         # (flipping costs about a millisecond, as much as a training step spends on it).
         self._mirrored: dict[int, object] = {}
 
@@ -58,7 +62,7 @@ class RandomFlip(Dataset):
         mirrored = self._mirrored.get(index)
         if mirrored is None:
             mirrored = self._mirrored[index] = flip_sample(self.dataset[index])
-        return copy.copy(mirrored)
+        return mirrored
 
 
 class EpochSampler(Sampler):

@@ -1,4 +1,7 @@
-"""The typed batch every member model consumes (``SceneBatch.from_hetero`` of a PyG batch).
+"""The typed batch every member model consumes, and the sample it is stacked from.
+
+``SceneSample`` is one target's sample (``data.scene.record_to_sample``), ``SceneBatch`` a
+batch of them (``SceneBatch.collate``).
 
 Everything is in the target's agent frame (origin at the target's current
 position, heading along +y), metres and seconds. Sizes:
@@ -16,6 +19,7 @@ position, heading along +y), metres and seconds. Sizes:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
 import torch
@@ -32,6 +36,47 @@ VECTOR_FEATURES = 6  # x, y, turn_left, turn_right, in_intersection, yaw
 
 AGENT_TYPE_VEHICLE = 0
 AGENT_TYPE_PEDESTRIAN = 1
+
+
+@dataclass(frozen=True)
+class SceneSample:
+    """One target's sample: SceneBatch's fields for B = 1, without the ``*_batch`` vectors,
+    edge indices local to the sample. Samples are memoised and shared (data.dataset), so
+    they are read-only: a flip (data.augment) makes a new one."""
+
+    hist: torch.Tensor  # [1, H, F_AGENT]
+    hist_mask: torch.Tensor  # [1, H]
+    gt: torch.Tensor  # [1, T, 2]
+    pose: torch.Tensor  # [1, 3]
+    token: str
+    map_name: str
+    agents: torch.Tensor  # [na, H, F_AGENT]
+    agents_mask: torch.Tensor  # [na, H]
+    agents_type: torch.Tensor  # [na]
+    lanes: torch.Tensor  # [nl, LANE_SEGMENT_POSES, F_LANE]
+    lanes_mask: torch.Tensor  # [nl, LANE_SEGMENT_POSES]
+    lane_is_start: torch.Tensor  # [nl]
+    lane_visit: torch.Tensor  # [nl]
+    succ_edge_index: torch.Tensor  # [2, es], lane ids in [0, nl)
+    prox_edge_index: torch.Tensor  # [2, ep], lane ids in [0, nl)
+    agent_lane_edge_index: torch.Tensor  # [2, eal], row 0 agent id in [0, na), row 1 lane id
+    cand: torch.Tensor  # [1, CANDIDATES, CANDIDATE_POINTS, 2]
+    cand_mask: torch.Tensor  # [1, CANDIDATES]
+    cand_label: torch.Tensor  # [1]
+    cand_agent: torch.Tensor  # [1, CANDIDATES, H, F_AGENT]
+    cand_agent_mask: torch.Tensor  # [1, CANDIDATES, H]
+    vec: torch.Tensor  # [nv, VECTOR_POINTS, VECTOR_FEATURES]
+    vec_label: torch.Tensor  # [nv, T]
+
+
+# SceneBatch fields stacked row-wise from the samples' fields of the same name.
+STACKED = (
+    *("hist", "hist_mask", "gt", "pose"),
+    *("cand", "cand_mask", "cand_label", "cand_agent", "cand_agent_mask"),
+    *("agents", "agents_mask", "agents_type"),
+    *("lanes", "lanes_mask", "lane_is_start", "lane_visit"),
+    *("vec", "vec_label"),
+)
 
 
 @dataclass
@@ -91,49 +136,34 @@ class SceneBatch:
         }
 
     @classmethod
-    def from_hetero(cls, batch) -> SceneBatch:
-        """The typed view of a PyG ``Batch`` of samples made by ``data.scene.record_to_hetero``.
+    def collate(cls, samples: Sequence[SceneSample]) -> SceneBatch:
+        """Stack samples field by field: node rows are concatenated in sample order, each
+        ``*_batch`` vector names a row's sample, and edge indices are shifted by the rows of
+        the earlier samples, so they index the batch's ``agents`` / ``lanes``."""
+        stacked = {name: torch.cat([getattr(s, name) for s in samples]) for name in STACKED}
 
-        PyG has already offset each ``edge_index`` by the node counts of earlier samples,
-        so the edge indices here are global row ids of ``agents`` / ``lanes``.
-        """
-        agent, lane, vector = batch["agent"], batch["lane"], batch["vector"]
+        def rows(name: str) -> torch.Tensor:
+            return torch.tensor([getattr(s, name).shape[0] for s in samples])
 
-        def edges(key: tuple[str, str, str]) -> torch.Tensor:
-            return (
-                batch[key].edge_index
-                if "edge_index" in batch[key]
-                else torch.zeros(2, 0, dtype=torch.long)
-            )
+        def owner(counts: torch.Tensor) -> torch.Tensor:
+            return torch.repeat_interleave(torch.arange(len(samples)), counts)
 
-        def as_list(value) -> list[str]:
-            return [value] if isinstance(value, str) else list(value)
+        def edges(name: str, src_start: torch.Tensor, dst_start: torch.Tensor) -> torch.Tensor:
+            local = [getattr(s, name) for s in samples]
+            shift = torch.stack([src_start, dst_start])  # [2, B]: each sample's first rows
+            per_edge = torch.tensor([e.shape[1] for e in local])
+            return torch.cat(local, dim=1) + torch.repeat_interleave(shift, per_edge, dim=1)
 
+        lanes, agents = rows("lanes"), rows("agents")
+        lane_start, agent_start = lanes.cumsum(0) - lanes, agents.cumsum(0) - agents
         return cls(
-            hist=batch.hist,
-            hist_mask=batch.hist_mask,
-            gt=batch.gt,
-            pose=batch.pose,
-            tokens=as_list(batch.token),
-            map_names=as_list(batch.map_name),
-            agents=agent.x,
-            agents_mask=agent.mask,
-            agents_type=agent.type,
-            agents_batch=agent.batch,
-            lanes=lane.x,
-            lanes_mask=lane.mask,
-            lanes_batch=lane.batch,
-            lane_is_start=lane.is_start,
-            lane_visit=lane.visit,
-            succ_edge_index=edges(("lane", "successor", "lane")),
-            prox_edge_index=edges(("lane", "proximal", "lane")),
-            agent_lane_edge_index=edges(("agent", "near", "lane")),
-            cand=batch.cand,
-            cand_mask=batch.cand_mask,
-            cand_label=batch.cand_label,
-            cand_agent=batch.cand_agent,
-            cand_agent_mask=batch.cand_agent_mask,
-            vec=vector.x,
-            vec_batch=vector.batch,
-            vec_label=vector.label,
+            **stacked,
+            tokens=[s.token for s in samples],
+            map_names=[s.map_name for s in samples],
+            agents_batch=owner(agents),
+            lanes_batch=owner(lanes),
+            vec_batch=owner(rows("vec")),
+            succ_edge_index=edges("succ_edge_index", lane_start, lane_start),
+            prox_edge_index=edges("prox_edge_index", lane_start, lane_start),
+            agent_lane_edge_index=edges("agent_lane_edge_index", agent_start, lane_start),
         )

@@ -1,20 +1,18 @@
-"""A cached split as a torch Dataset of HeteroData samples, and the collate to SceneBatch."""
+"""A cached split as a torch Dataset of SceneSamples, and the collate to SceneBatch."""
 
 from __future__ import annotations
 
-import copy
 from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 from torch.utils.data import Dataset
-from torch_geometric.data import Batch
 
-from data.batch import SceneBatch
+from data.batch import SceneBatch, SceneSample
 from data.cache.format import unpack_record
 from data.config import SampleSettings
 from data.lane_graph import MapTable
-from data.scene import record_to_hetero
+from data.scene import record_to_sample
 
 # Built samples, per process and per cached split (keyed by its folder and shard checksums):
 # building one (lanes into the agent frame, vectors, labels) costs ~3 ms, more than a
@@ -61,17 +59,16 @@ class CachedSplit(Dataset):
         k, j = self.index[i]
         return unpack_record(self.shards[k], j)
 
-    def __getitem__(self, i: int):
-        """The sample, built once per process; a shallow copy, so that a flip (which
-        replaces tensors, never writes into them) leaves the memo as it is."""
-        data = self._built.get(i)
-        if data is None:
+    def __getitem__(self, i: int) -> SceneSample:
+        """The sample, built once per process and shared (samples are read-only)."""
+        sample = self._built.get(i)
+        if sample is None:
             rec = self.record(i)
-            data = record_to_hetero(rec, self.maps[rec["map_name"]], self.settings)
-            self._built[i] = data
-        return copy.copy(data)
+            sample = record_to_sample(rec, self.maps[rec["map_name"]], self.settings)
+            self._built[i] = sample
+        return sample
 
 
-def collate_scenes(samples) -> SceneBatch:
-    """PyG batching (edge indices offset per sample), then the typed view."""
-    return SceneBatch.from_hetero(Batch.from_data_list(samples))
+def collate_scenes(samples: list[SceneSample]) -> SceneBatch:
+    """The DataLoader's collate: samples stacked field by field (SceneBatch.collate)."""
+    return SceneBatch.collate(samples)

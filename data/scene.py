@@ -1,19 +1,16 @@
-"""Decoding a cached record into a torch-geometric ``HeteroData`` sample.
+"""Decoding a cached record into a ``SceneSample`` (data.batch).
 
-Node types ``agent``, ``lane`` (lane-graph segments), ``vector`` (5-point lane vectors); edge
-types ``(lane, successor, lane)``, ``(lane, proximal, lane)``, ``(agent, near, lane)``.
-Per-target tensors (history, gt, pose, candidates) are graph-level attributes with a leading
-dimension of 1. Lane poses come from the map's ``MapTable``, moved into the agent frame here;
-vectors are labelled per future step with the one nearest the ground truth.
+Node sets: agents, lanes (lane-graph segments), vectors (5-point lane vectors); edges:
+lane successor, lane proximal, agent near lane, indexed within the sample. Per-target
+tensors (history, gt, pose, candidates) have a leading dimension of 1. Lane poses come from
+the map's ``MapTable``, moved into the agent frame here; vectors are labelled per future step
+with the one nearest the ground truth.
 """
 
 from __future__ import annotations
 
-from collections import defaultdict
-
 import numpy as np
 import torch
-from torch_geometric.data import HeteroData
 
 from data.batch import (
     AGENT_FEATURES,
@@ -24,14 +21,11 @@ from data.batch import (
     LANE_FEATURES,
     VECTOR_FEATURES,
     VECTOR_POINTS,
+    SceneSample,
 )
 from data.config import SampleSettings
 from data.features import local_lane_poses
 from data.lane_graph import MapTable
-
-SUCCESSOR = ("lane", "successor", "lane")
-PROXIMAL = ("lane", "proximal", "lane")
-AGENT_LANE = ("agent", "near", "lane")
 
 
 def lane_vectors(lanes: np.ndarray, valid: np.ndarray, turn: np.ndarray, inter: np.ndarray):
@@ -76,14 +70,7 @@ def vector_labels(vec: np.ndarray, gt: np.ndarray) -> np.ndarray:
     return label
 
 
-def _precache(store) -> None:
-    # PyG creates this dict lazily and, until then, looks it up through a raised
-    # AttributeError on every attribute set: creating it first makes building a
-    # sample several times faster.
-    store.__dict__.setdefault("_cached_attr", defaultdict(set))
-
-
-def record_to_hetero(rec: dict, table: MapTable, settings: SampleSettings) -> HeteroData:
+def record_to_sample(rec: dict, table: MapTable, settings: SampleSettings) -> SceneSample:
     pose = rec["pose"].astype(np.float64)
     ids = rec["lane_ids"].astype(np.int64)
     xy, yaw, valid = local_lane_poses(table, ids, pose, settings.extent)
@@ -110,36 +97,33 @@ def record_to_hetero(rec: dict, table: MapTable, settings: SampleSettings) -> He
     cand_agent_mask[:nc][has] = agents_mask[which[has]]
 
     t = torch.from_numpy
-    data = HeteroData()
-    for store in (data._global_store, data["agent"], data["lane"], data["vector"]):
-        _precache(store)
-    for key in (SUCCESSOR, PROXIMAL, AGENT_LANE):
-        _precache(data[key])
-    data["agent"].x = t(agents)
-    data["agent"].mask = t(agents_mask)
-    data["agent"].type = t(rec["agents_type"].astype(np.int64))
-    data["agent"].num_nodes = len(agents)
-    data["lane"].x = t(lanes)
-    data["lane"].mask = t(valid)
-    data["lane"].is_start = t(rec["lane_is_start"].astype(bool))
-    data["lane"].visit = t(rec["lane_visit"].astype(np.int64))
-    data["lane"].num_nodes = len(ids)
-    data["vector"].x = t(vec)
-    data["vector"].label = t(vector_labels(vec, gt))
-    data["vector"].num_nodes = len(vec)
-    data[SUCCESSOR].edge_index = t(rec["succ"].astype(np.int64).reshape(2, -1))
-    data[PROXIMAL].edge_index = t(rec["prox"].astype(np.int64).reshape(2, -1))
-    data[AGENT_LANE].edge_index = t(rec["agent_lane"].astype(np.int64).reshape(2, -1))
-    data.hist = t(rec["hist"].astype(np.float32))[None]
-    data.hist_mask = t(rec["hist_mask"].astype(bool))[None]
-    data.gt = t(gt)[None]
-    data.pose = t(pose.astype(np.float32))[None]
-    data.cand = t(cand)[None]
-    data.cand_mask = t(cand_mask)[None]
-    data.cand_label = torch.tensor([int(rec["cand_label"])])
-    data.cand_agent = t(cand_agent)[None]
-    data.cand_agent_mask = t(cand_agent_mask)[None]
-    data.token = rec["token"]
-    data.map_name = rec["map_name"]
-    assert data.gt.shape[1] == FUTURE_STEPS
-    return data
+
+    def edges(name: str) -> torch.Tensor:
+        return t(rec[name].astype(np.int64).reshape(2, -1))
+
+    assert gt.shape[0] == FUTURE_STEPS
+    return SceneSample(
+        hist=t(rec["hist"].astype(np.float32))[None],
+        hist_mask=t(rec["hist_mask"].astype(bool))[None],
+        gt=t(gt)[None],
+        pose=t(pose.astype(np.float32))[None],
+        token=str(rec["token"]),
+        map_name=str(rec["map_name"]),
+        agents=t(agents),
+        agents_mask=t(agents_mask),
+        agents_type=t(rec["agents_type"].astype(np.int64)),
+        lanes=t(lanes),
+        lanes_mask=t(valid),
+        lane_is_start=t(rec["lane_is_start"].astype(bool)),
+        lane_visit=t(rec["lane_visit"].astype(np.int64)),
+        succ_edge_index=edges("succ"),
+        prox_edge_index=edges("prox"),
+        agent_lane_edge_index=edges("agent_lane"),
+        cand=t(cand)[None],
+        cand_mask=t(cand_mask)[None],
+        cand_label=torch.tensor([int(rec["cand_label"])]),
+        cand_agent=t(cand_agent)[None],
+        cand_agent_mask=t(cand_agent_mask)[None],
+        vec=t(vec),
+        vec_label=t(vector_labels(vec, gt)),
+    )

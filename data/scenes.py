@@ -1,5 +1,5 @@
 """Samples of any devkit-loadable dataroot by token, built in memory with the cache's own
-feature code (``DevkitReader`` + ``SampleBuilder`` + ``record_to_hetero``): what the
+feature code (``DevkitReader`` + ``SampleBuilder`` + ``record_to_sample``): what the
 in-memory predictor reads a new scene with."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from data.dataset import collate_scenes
 from data.errors import DataError, SampleError
 from data.features import DevkitReader, SampleBuilder
 from data.lane_graph import MapTable
-from data.scene import record_to_hetero
+from data.scene import record_to_sample
 
 
 class SceneReader:
@@ -51,5 +51,5 @@ class SceneReader:
         samples = []
         for token in tokens:
             rec = self.record(token)
-            samples.append(record_to_hetero(rec, self.maps[rec["map_name"]], self.settings))
+            samples.append(record_to_sample(rec, self.maps[rec["map_name"]], self.settings))
         return collate_scenes(samples)

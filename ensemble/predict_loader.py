@@ -36,13 +36,13 @@ class _TokenScenes(Dataset):
     """Samples read from the dataroot by token (data.scenes.SceneReader), not from a cache."""
 
     def __init__(self, reader, tokens: list[str]):
-        from data.scene import record_to_hetero
+        from data.scene import record_to_sample
 
         self.tokens, self.samples = list(tokens), []
         for token in tokens:  # read up front: a bad token fails before any forward
             rec = reader.record(token)
             table = reader.maps[rec["map_name"]]
-            self.samples.append(record_to_hetero(rec, table, reader.settings))
+            self.samples.append(record_to_sample(rec, table, reader.settings))
 
     def __len__(self) -> int:
         return len(self.samples)

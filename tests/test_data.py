@@ -289,8 +289,9 @@ def test_flips_only_in_training(tiny_datamodule):
     assert torch.equal(flipped.cand_label, plain.cand_label)
     # labels stay right after the mirror: recomputed on the flipped sample they agree
     sample = RandomFlip(ds, 1.0)[(0, True)]
-    relabel = vector_labels(sample["vector"].x.numpy(), sample.gt[0].numpy())
-    assert np.array_equal(relabel, sample["vector"].label.numpy())
+    relabel = vector_labels(sample.vec.numpy(), sample.gt[0].numpy())
+    assert np.array_equal(relabel, sample.vec_label.numpy())
+    assert not torch.equal(ds[0].gt, sample.gt)  # the shared sample itself is not flipped
 
 
 def test_training_order_and_flips_depend_on_seed_and_epoch_only():
