@@ -88,22 +88,18 @@ def evaluate(
 
 
 def member_overrides(root: Path, decoder: str, model: str, seed: int, variant: str) -> list[str]:
-    """train.py overrides of one member. No loader workers: the training process builds
-    each sample once and reuses it for every epoch and every member it trains
-    (data.dataset), which a worker process would not share."""
+    """train.py overrides of one member (TRAIN_SETTINGS: how the demo trains)."""
     overrides = [f"model={model}", f"seed={seed}", f"variant={variant}", f"paths.root={root}"]
     if model != "cv":
         overrides.append(f"model.decoder={decoder}")
-    return [*overrides, "data.num_workers=0", *TRAIN_SETTINGS]
+    return [*overrides, *TRAIN_SETTINGS]
 
 
-# Validation while fitting only picks the best checkpoint: a quarter of train_val, once, after
-# the last epoch (the learning rate has decayed to zero by then), does.
-TRAIN_SETTINGS = [
-    "++trainer.limit_val_batches=0.25",
-    "++trainer.num_sanity_val_steps=0",
-    "++trainer.check_val_every_n_epoch=${model.max_epochs}",
-]
+# configs/trainer/demo.yaml: validation once, after the last epoch (what it is and why it is
+# honest: that file). No loader workers: the two lanes already fill both cores, and a lane's
+# process builds each sample once and reuses it for every epoch and every member it trains
+# (data.dataset), which a worker process would not share.
+TRAIN_SETTINGS = ["trainer=demo", "data.num_workers=0"]
 
 
 def member_lanes(root: Path, seeds: int, decoder: str) -> list[list[list[str]]]:

@@ -63,6 +63,9 @@ class TrainerConfig:
     gradient_clip_val: float | None = setting(1.0, ge=0)
     log_every_n_steps: int = setting(10, ge=1)
     enable_progress_bar: bool = True
+    check_val_every_n_epoch: int = setting(1, ge=1)  # validate (and pick best.ckpt) every N
+    limit_val_batches: float = setting(1.0, ge=0)  # <= 1: a share of train_val; > 1: batches
+    num_sanity_val_steps: int = setting(2, ge=-1)  # validation batches before the first epoch
 
 
 @dataclass

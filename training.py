@@ -75,19 +75,24 @@ class LogLines(ProgressBar):
 
 
 class Throughput(Callback):
-    """Training samples per second, measured over the fitted epochs."""
+    """Training samples per second over the fitted epochs: from each epoch's start to its
+    last training batch's end, so loading, collating, forward, backward and the optimiser
+    step count, and the epoch-end validation and checkpoints do not."""
 
     def __init__(self) -> None:
         self.samples = 0
         self.seconds = 0.0
-        self._start = 0.0
+        self._start = self._last = 0.0
 
-    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
-        self._start = time.perf_counter()
+    def on_train_epoch_start(self, trainer, pl_module) -> None:
+        self._start = self._last = time.perf_counter()
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        self.seconds += time.perf_counter() - self._start
+        self._last = time.perf_counter()
         self.samples += batch.size
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        self.seconds += self._last - self._start
 
     @property
     def samples_per_second(self) -> float | None:

@@ -2,10 +2,12 @@
 
     python bench/run.py [--root artifacts] [--repeats 3] [--quick] [--write BENCHMARKS.md]
     python bench/run.py --only samplers --write BENCHMARKS.md   # one section, spliced in
+    python bench/run.py --only training --baseline ../old-checkout --write BENCHMARKS.md
 
 Each step runs in its own process, so its peak memory (max RSS, from wait4)
-is its own. Steps: world generation, preprocessing, training throughput per
-family, the sampler table at nuScenes val scale, and evaluate.py on 4x_mixed
+is its own. Steps: world generation, preprocessing, training per family (throughput at
+the demo's settings, side by side with --baseline, an older checkout, when given;
+parameters at both scales; the official step), the sampler table at nuScenes val scale, and evaluate.py on 4x_mixed
 (needs the demo's members under --root; skipped with a note otherwise).
 Results go to <root>/bench/results.json; --write renders the markdown file.
 """
@@ -111,7 +113,9 @@ def bench_generation(repeats: int) -> dict:
     }
 
 
-def collect(root: Path, repeats: int, sampler_repeats: int, quick: bool, steps) -> dict:
+def collect(
+    root: Path, repeats: int, sampler_repeats: int, quick: bool, steps, baseline: Path | None
+) -> dict:
     results: dict = {
         "machine": machine(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -132,9 +136,13 @@ def collect(root: Path, repeats: int, sampler_repeats: int, quick: bool, steps) 
             "peak_rss_mib": max(r["_process"]["peak_rss_mib"] for r in runs),
         }
     if "training" in steps:
-        print("== training throughput", flush=True)
+        print("== training: throughput at the demo's settings, both scales", flush=True)
         results["training"] = run_module(
-            "bench.bench_training", root=str(root), steps=5 if quick else 20, repeats=repeats
+            "bench.bench_training",
+            root=str(root),
+            baseline=str(baseline) if baseline else None,
+            epochs=2 if quick else 3,
+            repeats=1 if quick else repeats,
         )
     if "samplers" in steps:
         print("== samplers at nuScenes val scale", flush=True)
@@ -192,8 +200,25 @@ def _generation(results: dict) -> list[str]:
 
 def _training(results: dict) -> list[str]:
     t = results["training"]
+    this, *others = t["checkouts"]
+    against = (
+        f" and, side by side in the same run, the baseline checkout `{others[0]}` "
+        f"(`--baseline`), alternating fits of the two"
+        if others
+        else " (no --baseline given: this commit alone)"
+    )
     return [
-        "## Training throughput (forward + backward + step, demo batches)",
+        "## Training (demo settings, 1 thread; both scales)",
+        "",
+        f"Throughput: samples/s of each family's member as `make demo` trains it (its demo "
+        f"settings: `demo.py`'s train.py overrides, trainer and batch), 1 torch thread, over "
+        f"epochs 2-{t['epochs']} of a {t['epochs']}-epoch fit (an epoch from its start to its "
+        f"last batch: loading, collate, forward, backward, step; not the validation or "
+        f"checkpoints), median of {t['repeats']} fits each, for this commit{against}. The first "
+        "epoch also builds the samples (once per process, reused by every later member of a "
+        "demo lane). Parameters at `model.scale=demo` and `official`; the official step is "
+        "one optimiser step of the official-scale member on a small demo-world batch, on CPU "
+        "(`python bench/bench_training.py`).",
         "",
         training_table(t),
         "",
@@ -335,10 +360,15 @@ def main() -> None:
         choices=list(SECTIONS),
         help="run only these steps; --write then replaces only their sections",
     )
+    parser.add_argument(
+        "--baseline", type=Path, help="an older checkout whose training throughput is timed too"
+    )
     parser.add_argument("--write", type=Path, help="render the results into this markdown file")
     args = parser.parse_args()
     steps = args.only or list(SECTIONS)
-    results = collect(args.root, args.repeats, args.sampler_repeats, args.quick, steps)
+    results = collect(
+        args.root, args.repeats, args.sampler_repeats, args.quick, steps, args.baseline
+    )
     out = (
         args.root
         / "bench"

@@ -101,6 +101,9 @@ class MemberModule(L.LightningModule):
         self.stage_metrics = nn.ModuleDict(
             {stage: self._make_metrics() for stage in ("val", "test")}
         )
+        # The loss terms' size-weighted sums over the training epoch (see _log_train).
+        self._epoch_sums: dict[str, torch.Tensor] = {}
+        self._epoch_samples = 0
 
     @property
     def num_modes(self) -> int:
@@ -155,16 +158,18 @@ class MemberModule(L.LightningModule):
         out = self(batch)
         losses = self.losses(batch, out)
         self._check_finite(losses, batch)
-        on_step = stage == "train"
-        for name, value in losses.items():
-            self.log(
-                f"{stage}/{name}",
-                value.detach(),
-                batch_size=batch.size,
-                on_step=on_step,
-                on_epoch=True,
-                prog_bar=name == "loss",
-            )
+        if stage == "train":
+            self._log_train(losses, batch.size)
+        else:
+            for name, value in losses.items():
+                self.log(
+                    f"{stage}/{name}",
+                    value.detach(),
+                    batch_size=batch.size,
+                    on_step=False,
+                    on_epoch=True,
+                    prog_bar=name == "loss",
+                )
         if stage in self.stage_metrics:
             for name, metric in self.stage_metrics[stage].items():
                 metric.update(out.traj.detach(), out.prob.detach(), batch.gt)
@@ -177,6 +182,27 @@ class MemberModule(L.LightningModule):
                     prog_bar=name == "minADE_5",
                 )
         return losses["loss"]
+
+    def _log_train(self, losses: dict[str, torch.Tensor], size: int) -> None:
+        """The optimised loss per step (and its epoch mean); the other terms as epoch means
+        only, summed here and logged once at the epoch's end: a Lightning ``log`` call
+        costs a few milliseconds, more than half a small family's step."""
+        self.log(
+            "train/loss", losses["loss"].detach(), batch_size=size, on_step=True, on_epoch=True,
+            prog_bar=True,
+        )  # fmt: skip
+        for name, value in losses.items():
+            if name != "loss":
+                self._epoch_sums[name] = self._epoch_sums.get(name, 0.0) + value.detach() * size
+        self._epoch_samples += size
+
+    def on_train_epoch_start(self) -> None:
+        self._epoch_sums, self._epoch_samples = {}, 0
+
+    def on_train_epoch_end(self) -> None:
+        """Each loss term's size-weighted mean over the epoch (what on_epoch=True logs)."""
+        for name, total in self._epoch_sums.items():
+            self.log(f"train/{name}", total / self._epoch_samples, on_step=False, on_epoch=True)
 
     def training_step(self, batch: SceneBatch, batch_idx: int):
         return self._shared_step(batch, "train")
