@@ -253,6 +253,7 @@ def _train(cfg: DictConfig, member_dir: Path, label: str, lock: FolderLock) -> P
     # Lightning and torch load only now: a bad command or a complete member is answered fast.
     import lightning as L
     import torch
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
 
     from ensemble.proposals import save_proposals
     from training import Throughput, build_trainer, predict_split
@@ -279,9 +280,16 @@ def _train(cfg: DictConfig, member_dir: Path, label: str, lock: FolderLock) -> P
     if resume:
         print(f"train.py: resuming {label} from {last}")
     start = time.perf_counter()
-    trainer.fit(
-        model, datamodule=datamodule, ckpt_path=resume, weights_only=True if resume else None
-    )
+    try:
+        trainer.fit(
+            model, datamodule=datamodule, ckpt_path=resume, weights_only=True if resume else None
+        )
+    except MisconfigurationException as error:  # a trainer.* value that does not fit the
+        # data, found once the loaders exist (e.g. limit_val_batches=0.25 of 2 batches)
+        raise SettingError(
+            f"bad trainer setting for this data: {' '.join(str(error).split())} (fix the "
+            "trainer.* overrides)"
+        ) from error
     fit_seconds = time.perf_counter() - start
     if not trainer.is_global_zero:  # under DDP only rank 0 writes the member
         return member_dir
