@@ -156,12 +156,15 @@ def run_benchmark(
     official_batch=16,
     official_steps=3,
 ) -> dict:
+    import os
+
     import torch
 
     torch.set_num_threads(1)
     root = Path(root).resolve()
     checkouts = [REPO] + ([Path(baseline).resolve()] if baseline else [])
-    return {
+    load_before = os.getloadavg()[1]
+    result = {
         "threads": 1,
         "epochs": epochs,
         "repeats": repeats,
@@ -170,6 +173,10 @@ def run_benchmark(
         "parameters": parameters(list(families), root),
         "official_step": official_step(list(families), root, official_batch, official_steps),
     }
+    # The machine's 5-minute load average before and after: on a shared machine the absolute
+    # rates move with it; the ratios of the alternating fits much less.
+    result["load_average"] = [load_before, os.getloadavg()[1]]
+    return result
 
 
 def training_table(result: dict) -> str:

@@ -119,6 +119,7 @@ def collect(
     results: dict = {
         "machine": machine(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "command": " ".join(["python bench/run.py", *sys.argv[1:]]),
     }
     if "generation" in steps:
         print("== world generation (demo preset)", flush=True)
@@ -201,6 +202,7 @@ def _generation(results: dict) -> list[str]:
 def _training(results: dict) -> list[str]:
     t = results["training"]
     this, *others = t["checkouts"]
+    load = t.get("load_average")
     against = (
         f" and, side by side in the same run, the baseline checkout `{others[0]}` "
         f"(`--baseline`), alternating fits of the two"
@@ -218,7 +220,13 @@ def _training(results: dict) -> list[str]:
         "epoch also builds the samples (once per process, reused by every later member of a "
         "demo lane). Parameters at `model.scale=demo` and `official`; the official step is "
         "one optimiser step of the official-scale member on a small demo-world batch, on CPU "
-        "(`python bench/bench_training.py`).",
+        "(`python bench/bench_training.py`)."
+        + (
+            f" The machine's 5-minute load average was {load[0]:.1f} before and {load[1]:.1f} "
+            "after (2 cores)."
+            if load
+            else ""
+        ),
         "",
         training_table(t),
         "",
@@ -333,8 +341,9 @@ def splice(text: str, results: dict, steps: list[str]) -> str:
     for step in steps:
         title, *body = SECTIONS[step](results)
         body[1:1] = [
-            f"Measured {results['date']} on {results['machine']}, by `python bench/run.py "
-            f"--only {step} --write BENCHMARKS.md`.",
+            f"Measured {results['date']} on {results['machine']}, by `"
+            + results.get("command", f"python bench/run.py --only {step} --write BENCHMARKS.md")
+            + "`.",
             "",
         ]
         start = text.index(title)

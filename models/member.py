@@ -185,12 +185,10 @@ class MemberModule(L.LightningModule):
 
     def _log_train(self, losses: dict[str, torch.Tensor], size: int) -> None:
         """The optimised loss per step (and its epoch mean); the other terms as epoch means
-        only, summed here and logged once at the epoch's end: a Lightning ``log`` call
-        costs a few milliseconds, more than half a small family's step."""
-        self.log(
-            "train/loss", losses["loss"].detach(), batch_size=size, on_step=True, on_epoch=True,
-            prog_bar=True,
-        )  # fmt: skip
+        only, summed here and logged once at the epoch's end: a Lightning ``log`` call costs
+        about a millisecond on CPU, and LaPred's whole demo step about ten."""
+        loss = losses["loss"].detach()
+        self.log("train/loss", loss, batch_size=size, on_step=True, on_epoch=True, prog_bar=True)
         for name, value in losses.items():
             if name != "loss":
                 self._epoch_sums[name] = self._epoch_sums.get(name, 0.0) + value.detach() * size
