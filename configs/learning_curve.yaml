@@ -13,6 +13,8 @@ seed: 0                      # the members' seed
 split: val                   # scored split (its proposals are the only ones written)
 train: [trainer=demo, data.num_workers=0]  # how every member trains: as demo.py trains
 name: null                   # result folder under results/; null: learning_curve-<model>
+force: false                 # retrain the members (a member trained with another config is
+                             # refused, not reused: train.py names the settings that differ)
 
 paths:
   root: artifacts            # members under curves/, results under results/

@@ -1,7 +1,11 @@
 """Validation metrics of one family's member by training length: the learning curve.
 
     python -m experiments.learning_curve model=pgp epochs=[4,8,16,32,64] [seed=0]
-        [paths.root=artifacts] [any train.py override, e.g. data.synthetic.seed=1]
+        [paths.root=artifacts] [force=true] [model.* / data.* overrides, e.g. data.synthetic.seed=1]
+        [train='["trainer=demo","data.num_workers=0","trainer.limit_val_batches=1.0"]']
+
+Model and data overrides go on to train.py as given; ``train`` lists the other train.py
+overrides of every member (the default: the demo's trainer, no loader workers).
 
 For each epoch count N it trains one member with ``model.epochs.<decoder>=N`` through
 train.py, as the demo trains (``train``: trainer=demo, no loader workers), into
@@ -41,7 +45,7 @@ from data.devkit import SPLITS
 REPO = Path(__file__).resolve().parents[1]
 METRICS = ("minADE_5", "MR_5", "minFDE_1")
 # The curve's own settings: never passed on to train.py.
-OWN_KEYS = ("epochs", "seed", "split", "train", "name", "paths.root")
+OWN_KEYS = ("epochs", "seed", "split", "train", "name", "force", "paths.root")
 
 
 @dataclass
@@ -53,6 +57,7 @@ class CurveConfig:
     split: str = setting("val", choices=SPLITS)
     train: list[str] = field(default_factory=list)  # train.py overrides of every member
     name: str | None = None  # result folder; null: learning_curve-<model>[-<decoder>]
+    force: bool = False  # retrain every member (train.py force=true), else reuse complete ones
     model: Any = MISSING
     data: Any = MISSING
     paths: PathsConfig = field(default_factory=PathsConfig)
@@ -106,6 +111,7 @@ def train_overrides(cfg: DictConfig, epochs: int, extra: list[str]) -> list[str]
         f"model.epochs.{decoder}={epochs}",
         f"member_dir={quoted(member_dir(cfg, epochs))}",
         f"predict_splits=[{cfg.split}]",
+        f"force={str(bool(cfg.force)).lower()}",
     ]
 
 
