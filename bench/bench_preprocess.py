@@ -19,10 +19,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from common.errors import DataError
 from data.cache.workers import DevkitContext
 from data.datamodule import NuScenesDataModule
 from data.devkit import SPLITS, check_dataroot
-from data.errors import DataError
 
 
 def _dir_bytes(path: Path) -> int:

@@ -8,8 +8,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from omegaconf import MISSING
 
+from common.errors import DataError
 from common.settings import editable, setting
-from data.errors import DataError
 from data.synthetic.presets import PRESETS
 
 

@@ -16,6 +16,7 @@ import lightning as L
 import numpy as np
 from torch.utils.data import DataLoader
 
+from common.errors import DataError
 from data import devkit
 from data.augment import EpochSampler, RandomFlip
 from data.cache.build import build_split
@@ -25,7 +26,6 @@ from data.cache.verify import load_split
 from data.cache.workers import DevkitContext
 from data.config import SampleSettings
 from data.dataset import CachedSplit, collate_scenes
-from data.errors import DataError
 from data.lane_graph import MapTable
 
 log = logging.getLogger(__name__)

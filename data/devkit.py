@@ -14,7 +14,7 @@ import io
 import json
 from pathlib import Path
 
-from data.errors import DataError
+from common.errors import DataError
 
 TABLES = (
     "category",

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.errors import SampleError
 from data.batch import (
     AGENT_FEATURES,
     AGENT_TYPE_PEDESTRIAN,
@@ -19,7 +20,6 @@ from data.batch import (
     HISTORY_STEPS,
 )
 from data.config import SampleSettings
-from data.errors import SampleError
 from data.frames import global_to_local, local_to_global
 from data.lane_graph import MapTable, wrap_angle
 

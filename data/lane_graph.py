@@ -11,7 +11,7 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from data.errors import DataError
+from common.errors import DataError
 
 TURN_THRESHOLD = np.pi / 6  # heading change over a lane that makes it a turn
 

@@ -8,12 +8,12 @@ from pathlib import Path
 
 from nuscenes.prediction import PredictHelper
 
+from common.errors import DataError, SampleError
 from data import devkit
 from data.cache.format import pack_records, unpack_record
 from data.cache.maps import build_table
 from data.config import SampleSettings
 from data.dataset import collate_scenes
-from data.errors import DataError, SampleError
 from data.features import DevkitReader, SampleBuilder
 from data.lane_graph import MapTable
 from data.sample_decode import record_to_sample

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import DataError
 from data import devkit
 from data.batch import FUTURE_STEPS
 from data.cache.format import write_json, write_npz
-from data.errors import DataError
 from data.features import STEP_SECONDS, quaternion_yaw
 from data.targets import Targets, oracle_futures, read_targets
 

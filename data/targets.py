@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import DataError
 from data import devkit
 from data.cache.format import read_verified_npz, write_npz
-from data.errors import DataError
 
 
 def write_targets(root: Path, split: str, split_dir: Path, shards: list[dict]) -> dict:

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import yaml
 
+from common.errors import MemberMismatchError, MissingMemberError
 from data.cache.format import sha256_file
-from ensemble.errors import MemberMismatchError, MissingMemberError
 from ensemble.members import MemberSpec, refuse_if_training
 
 MEMBER_FILE = "member.yaml"

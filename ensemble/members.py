@@ -10,8 +10,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.errors import EnsembleError, MemberMismatchError, MissingMemberError
 from common.locks import LOCK_FILE, LockHeldError, holder
-from ensemble.errors import EnsembleError, MemberMismatchError, MissingMemberError
 from ensemble.proposals import ProposalSet, check_tokens, load_proposals
 
 

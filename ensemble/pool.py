@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ensemble.errors import EnsembleError
+from common.errors import EnsembleError
 from ensemble.proposals import ProposalSet
 
 WEIGHT_SUM_TOLERANCE = 1e-4

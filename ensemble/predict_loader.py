@@ -10,8 +10,8 @@ import torch
 from lightning.pytorch.callbacks import Callback
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from common.errors import EnsembleError
 from data.dataset import collate_scenes
-from ensemble.errors import EnsembleError
 
 
 class ShardedBatches(Sampler):

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ensemble.errors import MissingMemberError, PredictionFileError
+from common.errors import MissingMemberError, PredictionFileError
 
 HORIZON = 12  # steps: 6 s at 2 Hz, the challenge's horizon
 MAX_MODES = 25  # the devkit's MAX_NUMBER_OF_MODES

@@ -25,9 +25,9 @@ from hydra.utils import get_class, instantiate
 from torch import nn
 
 from common.config_groups import group_config
+from common.errors import EnsembleError, MemberMismatchError, PredictionFileError
 from data.batch import SceneBatch
 from ensemble.checkpoints import MemberCheckpoint, read_member
-from ensemble.errors import EnsembleError, MemberMismatchError, PredictionFileError
 from ensemble.inference import member_proposals
 from ensemble.members import MemberSpec
 from ensemble.pool import PooledSet, check_member_weights, pool_tensors

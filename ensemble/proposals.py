@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from ensemble.errors import MemberMismatchError, ProposalFileError
+from common.errors import MemberMismatchError, ProposalFileError
 
 REQUIRED_META = (
     "model",

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ensemble.errors import EnsembleError, PredictionFileError
+from common.errors import EnsembleError, PredictionFileError
 from ensemble.members import LoadedMember, MemberSpec, resolve_members
 from ensemble.prediction_files import PredictionFile, read_prediction_file
 from ensemble.proposals import ProposalSet

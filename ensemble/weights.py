@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ensemble.errors import EnsembleError
+from common.errors import EnsembleError
 from ensemble.proposals import ProposalSet
 
 

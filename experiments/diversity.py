@@ -30,10 +30,10 @@ import numpy as np
 import torch
 
 from common.entry import one_line_errors
+from common.errors import ExperimentError
 from common.markdown import table
 from data.targets import load_targets
 from ensemble.proposals import load_proposals
-from experiments.errors import ExperimentError
 from experiments.results import write_folder
 from metrics import min_ade
 from metrics.ranking import devkit_mode_order

@@ -20,7 +20,7 @@ from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
-from experiments.errors import ExperimentError  # noqa: E402
+from common.errors import ExperimentError  # noqa: E402
 
 METHOD_TITLES = {"topk": "Top-k", "mbrm": "MBRM (ours)", "mbrm_paper": "MBRM (paper mode)"}
 MAP_LAYERS = (

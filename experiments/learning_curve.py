@@ -68,7 +68,7 @@ ConfigStore.instance().store(name="learning_curve_schema", node=CurveConfig)
 
 def check_curve(cfg: DictConfig) -> list[int]:
     """The epoch counts, ascending, once each; a bad setting is one line before any work."""
-    from experiments.errors import ExperimentError
+    from common.errors import ExperimentError
 
     check_settings(cfg, CurveConfig)
     if not cfg.epochs:
@@ -117,7 +117,7 @@ def train_overrides(cfg: DictConfig, epochs: int, extra: list[str]) -> list[str]
 
 def train(cfg: DictConfig, epochs: int, extra: list[str]) -> Path:
     """The member of ``epochs`` epochs, trained by train.py (or reused when complete)."""
-    from experiments.errors import ExperimentError
+    from common.errors import ExperimentError
 
     command = [sys.executable, str(REPO / "train.py"), *train_overrides(cfg, epochs, extra)]
     done = subprocess.run(command)  # in this cwd: relative paths mean what they mean here

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from common.errors import ExperimentError
 from common.markdown import fixed, table
 from common.progress import progress_bar
 from common.settings import setting
 from experiments.config import ExperimentConfig
-from experiments.errors import ExperimentError
 from experiments.figures import figure_map_risk
 from experiments.workbench import Outcome, Workbench, members_record, row
 from metrics.drivable_field import drivable_field

@@ -19,11 +19,11 @@ import numpy as np
 import torch
 
 from common.entry import one_line_errors
+from common.errors import ExperimentError
 from common.markdown import table
 from data.targets import load_targets
 from ensemble.members import MemberSpec, available_seeds, load_members
 from experiments import diversity
-from experiments.errors import ExperimentError
 from experiments.results import write_folder
 from metrics import min_ade, min_fde, miss_rate, offroad_rate
 from metrics.ranking import devkit_mode_order

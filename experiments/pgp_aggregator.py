@@ -20,6 +20,7 @@ import torch
 from hydra.utils import get_class, instantiate
 from omegaconf import OmegaConf
 
+from common.errors import ExperimentError
 from common.markdown import mean_std, table
 from common.progress import progress_bar
 from common.settings import setting
@@ -28,7 +29,6 @@ from ensemble.inference import member_proposals
 from ensemble.members import LoadedMember
 from ensemble.proposals import ProposalSet
 from experiments.config import ExperimentConfig
-from experiments.errors import ExperimentError
 from experiments.workbench import Outcome, Workbench, members_record, row
 
 METRICS = ("minADE", "minFDE", "MR")

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.errors import ExperimentError, ResultsExistError
 from common.markdown import mean_std, table
-from experiments.errors import ExperimentError, ResultsExistError
 from experiments.scoring import METRIC_KEYS
 
 ROW_KEYS = (

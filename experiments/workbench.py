@@ -13,12 +13,12 @@ import torch
 from omegaconf import OmegaConf
 
 import sampling
+from common.errors import EnsembleError, MemberMismatchError, MissingMemberError
 from data.cache.format import cache_key
 from data.config import SampleSettings
 from data.devkit import check_dataroot
 from data.split_targets import split_targets
 from data.targets import Targets, load_targets
-from ensemble.errors import EnsembleError, MemberMismatchError, MissingMemberError
 from ensemble.members import LoadedMember, MemberSpec, load_members
 from ensemble.pool import PooledSet, pool
 from ensemble.prediction_files import PredictionFile, read_prediction_file

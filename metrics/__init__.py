@@ -29,7 +29,7 @@ import importlib
 _HOMES = {
     "BrierMinADE": "metrics.running",
     "BrierMinFDE": "metrics.running",
-    "MetricsError": "metrics.errors",
+    "MetricsError": "common.errors",
     "MinADE": "metrics.running",
     "MinFDE": "metrics.running",
     "MissRate": "metrics.running",

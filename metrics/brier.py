@@ -24,8 +24,8 @@ Tied probabilities at the cut-off follow the devkit's order, as minADE_k does.
 
 import torch
 
+from common.errors import MetricsError
 from metrics.displacement import _result_dtype, as_tensors, check_inputs, pointwise_distances
-from metrics.errors import MetricsError
 from metrics.ranking import devkit_mode_order
 
 

@@ -27,7 +27,7 @@ from nuscenes.eval.prediction.config import PredictionConfig, load_prediction_co
 from nuscenes.eval.prediction.data_classes import Prediction
 from nuscenes.prediction import PredictHelper
 
-from metrics.errors import MetricsError
+from common.errors import MetricsError
 
 # A config's OffRoadRate rasterises all four maps when it is built (seconds, ~3 GB on real
 # maps), so one config is kept per helper and config name while the helper lives.

@@ -15,7 +15,7 @@ comparison) unless the device lacks float64; the result has ``pred``'s dtype.
 
 import torch
 
-from metrics.errors import MetricsError
+from common.errors import MetricsError
 from metrics.ranking import devkit_mode_order
 
 

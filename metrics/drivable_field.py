@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from metrics.errors import MetricsError
+from common.errors import MetricsError
 from metrics.offroad import _mask_key
 
 DEFAULT_RESOLUTION = 0.5  # metres per cell

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from scipy import interpolate
 
-from metrics.errors import MetricsError
+from common.errors import MetricsError
 
 PIXELS_PER_METER = 10
 SPLINE_POINTS = 200

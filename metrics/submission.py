@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 from nuscenes.eval.prediction.data_classes import MAX_NUMBER_OF_MODES, Prediction
 
+from common.errors import MetricsError
 from metrics.devkit_eval import to_predictions
-from metrics.errors import MetricsError
 
 
 @dataclass

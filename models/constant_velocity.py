@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import torch
 
+from common.errors import ModelError
 from data.batch import FUTURE_STEPS, SceneBatch
-from models.errors import ModelError
 from models.layers import STEP_SECONDS
 from models.member import MemberModule, MemberOutput
 

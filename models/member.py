@@ -21,9 +21,9 @@ import torch
 from torch import nn
 
 import metrics
+from common.errors import ModelError, NonFiniteLossError
 from common.settings import setting
 from data.batch import SceneBatch
-from models.errors import ModelError, NonFiniteLossError
 from models.settings import plain, read, read_groups
 
 # (name, metric class, k) logged on validation and test epochs.

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from common.errors import DataError
 from data.augment import EpochSampler, RandomFlip
 from data.batch import CANDIDATES, FUTURE_STEPS, HISTORY_STEPS, SceneBatch
 from data.cache.build import build_split
@@ -22,7 +23,6 @@ from data.cache.format import sha256_file
 from data.datamodule import NuScenesDataModule
 from data.dataset import collate_scenes
 from data.devkit import check_dataroot, load_map, split_tokens
-from data.errors import DataError
 from data.sample_decode import vector_labels
 
 

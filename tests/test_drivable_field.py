@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from common.errors import MetricsError
 from metrics import offroad
 from metrics.drivable_field import clear_field_cache, drivable_field
-from metrics.errors import MetricsError
 from tests.test_metrics_offroad import AREAS, CANVAS, HOLES, write_map
 
 

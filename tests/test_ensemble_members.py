@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from ensemble.errors import EnsembleError, MemberMismatchError, MissingMemberError
+from common.errors import EnsembleError, MemberMismatchError, MissingMemberError
 from ensemble.members import MemberSpec, available_seeds, load_members, resolve_members
 from tests.fixtures.ensemble import fabricate_targets, write_member
 

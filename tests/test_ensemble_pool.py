@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from ensemble.errors import EnsembleError
+from common.errors import EnsembleError
 from ensemble.pool import pool
 from ensemble.proposals import ProposalSet
 from ensemble.weights import fit_member_weights

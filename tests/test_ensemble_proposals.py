@@ -6,7 +6,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from ensemble.errors import MemberMismatchError, ProposalFileError
+from common.errors import MemberMismatchError, ProposalFileError
 from ensemble.proposals import load_proposals, save_proposals
 from tests.fixtures.ensemble import fabricate_targets, member_proposals
 

@@ -20,8 +20,8 @@ from omegaconf import OmegaConf
 
 import evaluate
 import metrics
+from common.errors import EnsembleError, PredictionFileError
 from data.targets import load_targets
-from ensemble.errors import EnsembleError, PredictionFileError
 from ensemble.members import MemberSpec, load_members, resolve_members
 from ensemble.pool import pool
 from ensemble.prediction_files import read_prediction_file

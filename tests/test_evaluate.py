@@ -15,10 +15,16 @@ from hydra import compose, initialize_config_dir
 import evaluate
 import experiments
 import metrics
-from common.errors import MbrmError, UsageError
-from data.errors import DataError
-from ensemble.errors import EnsembleError, MissingMemberError, ProposalFileError
-from experiments.errors import ExperimentError, ResultsExistError
+from common.errors import (
+    DataError,
+    EnsembleError,
+    ExperimentError,
+    MbrmError,
+    MissingMemberError,
+    ProposalFileError,
+    ResultsExistError,
+    UsageError,
+)
 from experiments.results import ROW_KEYS
 from metrics.submission import write_submission
 from tests.fixtures.ensemble import fabricate_world, member_proposals

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from experiments.errors import ResultsExistError
+from common.errors import ResultsExistError
 from experiments.results import ResultFolder, to_csv, to_markdown
 
 ROWS = [

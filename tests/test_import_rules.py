@@ -89,11 +89,11 @@ def test_every_project_error_derives_from_one_base(module, name):
 def test_the_error_scan_finds_the_known_errors():
     found = set(project_error_classes())
     assert {
-        ("data.errors", "DataError"),
-        ("ensemble.errors", "EnsembleError"),
-        ("experiments.errors", "ResultsExistError"),
-        ("metrics.errors", "MetricsError"),
-        ("models.errors", "ModelError"),
+        ("common.errors", "DataError"),
+        ("common.errors", "EnsembleError"),
+        ("common.errors", "ResultsExistError"),
+        ("common.errors", "MetricsError"),
+        ("common.errors", "ModelError"),
         ("sampling.types", "SamplingError"),
         ("common.errors", "UsageError"),
     } <= found

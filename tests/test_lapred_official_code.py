@@ -9,8 +9,8 @@ import math
 import pytest
 import torch
 
+from common.errors import ModelError
 from data.batch import CANDIDATE_POINTS, FUTURE_STEPS, HISTORY_STEPS
-from models.errors import ModelError
 from models.lapred import build
 from models.lapred.decoder_xy import LaPredOutput
 from models.lapred.encoder import EncoderSettings, unread_points

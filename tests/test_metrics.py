@@ -16,7 +16,7 @@ from nuscenes.eval.prediction.metrics import MinADEK, MinFDEK, MissRateTopK, Row
 from torchmetrics.utilities.data import dim_zero_sum
 
 import metrics
-from metrics.errors import MetricsError
+from common.errors import MetricsError
 
 KS = [1, 2, 3, 5, 10, 25]
 T = 12

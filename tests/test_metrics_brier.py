@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import metrics
-from metrics.errors import MetricsError
+from common.errors import MetricsError
 
 T = 12
 

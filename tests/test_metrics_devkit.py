@@ -16,8 +16,8 @@ from nuscenes.eval.prediction.compute_metrics import compute_metrics
 from nuscenes.map_expansion.map_api import NuScenesMap
 
 import metrics
+from common.errors import MetricsError
 from metrics import devkit_eval, offroad
-from metrics.errors import MetricsError
 from metrics.submission import read_submission, write_submission
 from tests.test_metrics_offroad import write_map
 

@@ -19,9 +19,9 @@ from nuscenes.eval.prediction.metrics import OffRoadRate, RowMean
 from nuscenes.map_expansion.map_api import NuScenesMap
 
 import metrics
+from common.errors import MetricsError
 from data.synthetic.map_writer import LIST_LAYERS  # the layers every expansion map has
 from metrics import offroad
-from metrics.errors import MetricsError
 
 CANVAS = {"singapore-onenorth": [1585.6, 2025.0], "boston-seaport": [2979.5, 2118.1]}
 

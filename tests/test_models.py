@@ -12,10 +12,9 @@ import torch
 from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
 
-from common.errors import MbrmError
+from common.errors import MbrmError, ModelError, NonFiniteLossError
 from data.batch import FUTURE_STEPS
 from models.constant_velocity import ConstantVelocity
-from models.errors import ModelError, NonFiniteLossError
 from models.laformer.decoder_path import RouteGRUDecoder
 from models.laformer.decoder_xy import LaplaceGRUDecoder
 from models.laformer.member import LAformerMember

@@ -8,11 +8,10 @@ import pytest
 import torch
 import yaml
 
+from common.errors import MissingMemberError, ModelError
 from data.cache.format import sha256_file
 from ensemble.checkpoints import read_member
-from ensemble.errors import MissingMemberError
 from ensemble.members import MemberSpec
-from models.errors import ModelError
 from models.lapred.member import LaPredMember
 
 OLD_CLASSES = [

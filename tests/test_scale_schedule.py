@@ -98,7 +98,7 @@ def test_constant_schedule_keeps_the_rate():
 
 
 def test_a_bad_schedule_is_refused_by_name():
-    from models.errors import ModelError
+    from common.errors import ModelError
     from models.lapred import member as lapred
 
     with pytest.raises((SettingError, ModelError), match=r"model.module.xy.schedule.kind"):

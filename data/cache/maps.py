@@ -7,11 +7,11 @@ import json
 import logging
 from pathlib import Path
 
+from common.errors import DataError
 from common.locks import LOCK_FILE, FolderLock
 from data import devkit
 from data.cache.format import read_verified_npz, sha256_file, write_json
 from data.config import SampleSettings
-from data.errors import DataError
 from data.lane_graph import MapTable, build_map_table
 
 log = logging.getLogger(__name__)

@@ -12,12 +12,12 @@ import multiprocessing as mp
 from collections import deque
 from pathlib import Path
 
+from common.errors import DataError, SampleError
 from common.progress import progress_bar
 from data import devkit
 from data.cache.format import pack_records, write_npz
 from data.cache.maps import ensure_maps
 from data.config import SampleSettings
-from data.errors import DataError, SampleError
 from data.features import DevkitReader, SampleBuilder
 from data.lane_graph import MapTable
 

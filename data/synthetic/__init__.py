@@ -1,6 +1,6 @@
 """Synthetic nuScenes worlds: roads, traffic and oracle futures in the real nuScenes format."""
 
-from data.synthetic.errors import WorldError
+from common.errors import WorldError
 from data.synthetic.presets import PRESETS, Preset
 from data.synthetic.world import ensure_world, generate_world
 

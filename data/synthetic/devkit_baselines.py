@@ -18,7 +18,7 @@ from nuscenes.eval.prediction.splits import get_prediction_challenge_split
 from nuscenes.prediction import PredictHelper
 from nuscenes.prediction.models.physics import ConstantVelocityHeading, PhysicsOracle
 
-from data.synthetic.errors import WorldError
+from common.errors import WorldError
 from data.synthetic.world import VERSION
 
 CONFIG = "predict_2020_icra.json"

@@ -22,7 +22,7 @@ from nuscenes.map_expansion.map_api import NuScenesMap  # noqa: E402
 from nuscenes.prediction import PredictHelper  # noqa: E402
 
 from common.entry import one_line_errors  # noqa: E402
-from data.synthetic.errors import WorldError  # noqa: E402
+from common.errors import WorldError  # noqa: E402
 from data.synthetic.stats import endpoint_groups  # noqa: E402
 from data.synthetic.world import VERSION  # noqa: E402
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from data.synthetic.errors import WorldError
+from common.errors import WorldError
 from data.synthetic.presets import CANVAS, PRESETS, Preset
 from data.synthetic.tables import SceneEntry, build_tables
 from data.synthetic.tokens import TokenMaker

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from common.errors import ModelError
 from common.settings import setting
 from data.batch import CANDIDATE_POINTS, SceneBatch
-from models.errors import ModelError
 from models.lane_path import CUE_FEATURES, path_cues, project, straight_path
 from models.layers import (
     MLP,

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import torch
 
+from common.errors import ModelError
 from data.batch import SceneBatch
-from models.errors import ModelError
 from models.member import Design, FamilyMember
 from models.pgp.aggregator import (
     Draws,
