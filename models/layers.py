@@ -74,10 +74,11 @@ class ConvLSTMEncoder(nn.Module):
 class GRUEncoder(nn.Module):
     """GRU over a masked sequence, read at each row's last valid step (the PGP encoders)."""
 
-    def __init__(self, in_dim: int, hidden: int):
+    def __init__(self, in_dim: int, hidden: int, embedding: int | None = None):
         super().__init__()
-        self.embed = nn.Linear(in_dim, hidden)
-        self.gru = nn.GRU(hidden, hidden, batch_first=True)
+        embedding = embedding or hidden  # the input embedding's width (PGP's: 16)
+        self.embed = nn.Linear(in_dim, embedding)
+        self.gru = nn.GRU(embedding, hidden, batch_first=True)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         if x.shape[0] == 0:
@@ -168,27 +169,31 @@ def pick_mode(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 
 def batched_kmeans(
-    points: torch.Tensor, k: int, iters: int = 10
+    points: torch.Tensor, k: int, iters: int = 10, starts: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Lloyd's k-means on every sample at once.
 
     points [B, S, D] -> (assign [B, S], size [B, k], centres [B, k, D]).
 
-    Farthest-point initialisation (deterministic given the points); a cluster that
-    empties keeps its previous centre. Runs without gradients: callers recompute the
-    centres from the assignment so that gradients flow through the member points.
+    Starts from ``starts`` [B, k, D] when given, else from farthest points (deterministic
+    given the points); a cluster that empties keeps its previous centre. Runs without
+    gradients: callers recompute the centres from the assignment so that gradients flow
+    through the member points.
     """
     with torch.no_grad():
         B, S, D = points.shape
         k = min(k, S)
-        rows = torch.arange(B, device=points.device)
-        centres = [points[:, 0]]
-        nearest = torch.cdist(points, centres[0].unsqueeze(1)).squeeze(-1)
-        for _ in range(1, k):
-            centres.append(points[rows, nearest.argmax(dim=1)])
-            step = torch.cdist(points, centres[-1].unsqueeze(1)).squeeze(-1)
-            nearest = torch.minimum(nearest, step)
-        c = torch.stack(centres, dim=1)  # [B, k, D]
+        if starts is not None:
+            c = starts.detach()[:, :k]
+        else:
+            rows = torch.arange(B, device=points.device)
+            centres = [points[:, 0]]
+            nearest = torch.cdist(points, centres[0].unsqueeze(1)).squeeze(-1)
+            for _ in range(1, k):
+                centres.append(points[rows, nearest.argmax(dim=1)])
+                step = torch.cdist(points, centres[-1].unsqueeze(1)).squeeze(-1)
+                nearest = torch.minimum(nearest, step)
+            c = torch.stack(centres, dim=1)  # [B, k, D]
         ones = points.new_ones(B, S)
         previous = None
         for done in range(iters + 1):

@@ -12,6 +12,7 @@ import torch
 from omegaconf import OmegaConf
 from torch.utils.data import DataLoader
 
+from common import scale
 from common.errors import MbrmError
 from data.batch import FUTURE_STEPS
 from models.constant_velocity import ConstantVelocity
@@ -185,6 +186,7 @@ def test_checkpoint_round_trip_weights_only(name, tmp_path):
 
 def model_config(name: str):
     """configs/model/<name>.yaml as composed under ``model`` (its interpolations need that)."""
+    scale.register()  # ${by_scale:...} (the demo values: the yaml's scale)
     return OmegaConf.create({"model": OmegaConf.load(CONFIG_DIR / f"{name}.yaml")}).model
 
 

@@ -22,6 +22,7 @@ from torch_geometric.utils import to_dense_batch
 
 from common.settings import setting
 from data.batch import SceneBatch
+from models.errors import ModelError
 from models.layers import MLP, NEG_INF, maybe_dropout
 from models.pgp.encoder import GraphEncoding
 
@@ -30,13 +31,17 @@ GOAL = 0  # column of the goal ("stop here") option in the policy table
 
 @dataclass
 class TraversalSettings:
-    max_traversal: int = setting(8, ge=1)  # nodes per sampled traversal (PGP: 15 on nuScenes)
+    max_traversal: int = setting(8, ge=1)  # nodes per sampled traversal (PGP's horizon: 15)
     samples_train: int = setting(32, ge=1)  # traversal (+ z) samples per target while training
     samples_val: int = setting(
         200, ge=1
     )  # ... in validation while fitting (picks the best checkpoint)
     samples_eval: int = setting(1000, ge=1)  # ... for proposals and test (PGP: 1000)
     eval_seed: int = 0  # fixed sampling seed at eval, so deterministic members repeat exactly
+    # PGP's selective aggregation (decoder=xy): heads, and the channels they split (None:
+    # hidden); PGP: 32 heads of 128.
+    attention_heads: int = setting(1, ge=1)
+    attention_width: int | None = setting(None, ge=1)
 
 
 @dataclass
@@ -134,7 +139,8 @@ def traverse(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Roll the policy from start [B, S] for `steps` nodes -> (visited [B, S, steps], -1
     once the goal edge was taken or for a sample without nodes; key [B, S], one integer per
-    distinct traversal: the start node and the edge slots taken)."""
+    distinct traversal: the start node and the edge slots taken, renumbered densely
+    whenever the next slot would overflow int64, as PGP's 15-node horizon does)."""
     current = start.flatten()
     alive = current >= 0
     current = current.clamp(min=0)
@@ -145,9 +151,18 @@ def traverse(
     cum = prob.cumsum(-1)
     width = max(prob.shape[1], 1)
     key = start.flatten() + 1
+    bound = max(prob.shape[0], 1) + 1  # every key is below it
     visited = []
     for _ in range(steps):
         visited.append(torch.where(alive, current, torch.full_like(current, -1)))
+        if len(visited) < steps and not bool(alive.any()):
+            # Every traversal has stopped: the rest is padding, and keys stay distinct.
+            visited += [visited[-1]] * (steps - len(visited))
+            break
+        if bound * width >= 2**62:
+            key = torch.unique(key, return_inverse=True)[1]
+            bound = key.numel()
+        bound *= width
         if prob.shape[0] == 0:
             key = key * width
             continue
@@ -175,37 +190,50 @@ def gt_sequence(batch: SceneBatch) -> torch.Tensor:
 
 class TraversalAttention(nn.Module):
     """PGP's selective aggregation: attention, queried by the target, over the node
-    encodings (plus a positional embedding) along each traversal."""
+    encodings (plus a positional embedding) along each traversal, with ``heads`` heads
+    splitting ``width`` channels (PGP: 32 heads of 128)."""
 
-    def __init__(self, hidden: int, length: int, dropout: float):
+    def __init__(self, hidden: int, length: int, dropout: float, heads: int = 1, width=None):
         super().__init__()
-        D = hidden
-        self.q, self.k, self.v = nn.Linear(D, D), nn.Linear(D, D), nn.Linear(D, D)
+        D, self.width = hidden, width or hidden
+        if self.width % heads:
+            raise ModelError(
+                f"model.module.xy.traversal.attention_width={self.width} must be a multiple of "
+                f"attention_heads={heads}"
+            )
+        self.heads = heads
+        self.q, self.k, self.v = (nn.Linear(D, self.width) for _ in range(3))
         self.position = nn.Embedding(length, D)
         self.drop = maybe_dropout(dropout)
 
     def forward(self, nodes, target, visited, owner, node_owner) -> torch.Tensor:
         """Traversals visited [U, L] (node ids, -1 = none) of samples owner [U], over
-        nodes [Nl, D] of samples node_owner [Nl] -> context [U, D] (zeros for an empty
+        nodes [Nl, D] of samples node_owner [Nl] -> context [U, width] (zeros for an empty
         traversal).
 
         The projections are linear and a node only ever appears in its own sample's
         traversals, so every node's key score and value are computed once, not once per
         (traversal, position); positions add their own key score and value."""
+        U, L = visited.shape
+        H, W = self.heads, self.width
         valid = visited >= 0
         if nodes.shape[0] == 0:
-            return target.new_zeros(visited.shape[0], target.shape[1])
-        L, scale = visited.shape[1], nodes.shape[1] ** -0.5
+            return target.new_zeros(U, W)
+        scale = (W // H) ** -0.5
         position = self.position.weight[:L]
-        query = self.q(target)  # [B, D]
-        node_score = (self.k(nodes) * query[node_owner]).sum(-1)  # [Nl]
-        pos_score = query @ (position @ self.k.weight.T).T  # [B, L]; k's bias is in node_score
+        query = self.q(target).view(-1, 1, H, W // H)  # [B, 1, H, d]
+        node_score = (self.k(nodes).view(-1, H, W // H) * query[node_owner, 0]).sum(-1)
+        # k's bias is in node_score: positions add only their projection.
+        pos_key = (position @ self.k.weight.T).view(1, L, H, W // H)
+        pos_score = (query * pos_key).sum(-1)  # [B, L, H]
         index = visited.clamp(min=0)
-        score = (node_score[index] + pos_score[owner]) * scale
-        weight = torch.softmax(score.masked_fill(~valid, NEG_INF), dim=-1)
-        weight = self.drop(weight) * valid.any(-1, keepdim=True)
-        values = self.v(nodes)[index]  # [U, L, D]
-        return torch.einsum("ul,uld->ud", weight, values) + weight @ (position @ self.v.weight.T)
+        score = (node_score[index] + pos_score[owner]) * scale  # [U, L, H]
+        weight = torch.softmax(score.masked_fill(~valid.unsqueeze(-1), NEG_INF), dim=1)
+        weight = self.drop(weight) * valid.any(-1).view(U, 1, 1)
+        values = self.v(nodes).view(-1, H, W // H)[index]  # [U, L, H, d]
+        pos_value = (position @ self.v.weight.T).view(L, H, W // H)
+        context = torch.einsum("ulh,ulhd->uhd", weight, values)
+        return (context + torch.einsum("ulh,lhd->uhd", weight, pos_value)).reshape(U, W)
 
 
 class _SampledTraversals(nn.Module):
@@ -229,25 +257,25 @@ class TraversalAggregator(_SampledTraversals):
 
     def __init__(self, hidden: int, dropout: float, settings: TraversalSettings):
         super().__init__(hidden, dropout, settings)
-        self.attention = TraversalAttention(hidden, settings.max_traversal, dropout)
+        self.attention = TraversalAttention(
+            hidden,
+            settings.max_traversal,
+            dropout,
+            settings.attention_heads,
+            settings.attention_width,
+        )
 
     def forward(self, batch: SceneBatch, graph: GraphEncoding, draws: Draws) -> Traversals:
         log_prob, dest, visited, key = self.sample(batch, graph, draws)
-        context, inverse = self._aggregate_distinct(batch, graph, visited, key, dest.shape[1])
+        context, inverse = self._aggregate_distinct(batch, graph, visited, key)
         return Traversals(log_prob, dest, visited, context, inverse)
 
-    def _aggregate_distinct(self, batch, graph, visited, key, width: int):
+    def _aggregate_distinct(self, batch, graph, visited, key):
         """(Context [U, D] of the distinct traversals, inverse [B * S] into them) for the
         traversals visited [B, S, L]: sampled traversals repeat a lot (a few routes per
-        target), so each distinct one (key [B, S], from a policy table ``width`` wide) is
-        aggregated once."""
+        target), so each distinct one (key [B, S]) is aggregated once."""
         B, S, L = visited.shape
-        if (graph.nodes.shape[0] + 1) * width**L >= 2**62:  # keys may overflow
-            owner = torch.arange(B, device=visited.device).view(B, 1, 1).expand(B, S, 1)
-            key = torch.cat([owner, visited], dim=-1).flatten(0, 1)
-            _, inverse = torch.unique(key, dim=0, return_inverse=True)
-        else:
-            _, inverse = torch.unique(key.flatten(), return_inverse=True)
+        _, inverse = torch.unique(key.flatten(), return_inverse=True)
         first = torch.full((int(inverse.max()) + 1,), B * S, device=key.device)
         first = first.scatter_reduce(0, inverse, torch.arange(B * S, device=key.device), "amin")
         owner = first // S

@@ -45,11 +45,13 @@ class LVMDecoder(nn.Module):
         dropout: float,
         settings: XYDecoderSettings,
         modes: nn.Module,
+        context: int | None = None,
     ):
         super().__init__()
         self.latent_dim = settings.latent_dim
-        # [target, context, z] -> hidden -> T xy offsets.
-        self.hidden = nn.Linear(2 * hidden + settings.latent_dim, settings.decoder_hidden)
+        # [target, context (the aggregator's width; None: hidden), z] -> hidden -> T xy offsets.
+        width = hidden + (context or hidden) + settings.latent_dim
+        self.hidden = nn.Linear(width, settings.decoder_hidden)
         self.dec_drop = maybe_dropout(dropout)
         self.out = nn.Linear(settings.decoder_hidden, 2 * FUTURE_STEPS)
         self.modes = modes
@@ -61,8 +63,9 @@ class LVMDecoder(nn.Module):
         the context once per distinct traversal (context [U, D], inverse [B * S] into it),
         then summed per sample with the z term: the same layer, without repeating its
         inputs 1000 times."""
-        D, S = target.shape[1], z.shape[0] // target.shape[0]
-        w_target, w_context, w_z = self.hidden.weight.split([D, D, z.shape[1]], dim=1)
+        S = z.shape[0] // target.shape[0]
+        sizes = [target.shape[1], context.shape[1], z.shape[1]]
+        w_target, w_context, w_z = self.hidden.weight.split(sizes, dim=1)
         pre = (target @ w_target.T).repeat_interleave(S, 0) + (context @ w_context.T)[inverse]
         hidden = F.leaky_relu(pre + z @ w_z.T + self.hidden.bias)
         return self.out(self.dec_drop(hidden)) * POSITION_SCALE
@@ -74,7 +77,7 @@ class LVMDecoder(nn.Module):
         target = graph.target
         z = torch.randn(B * S, self.latent_dim, generator=draws.generator, device=target.device)
         samples = self.decode(target, traversals.context, traversals.inverse, z)
-        traj, prob = self.modes(samples.view(B, S, T * 2))
+        traj, prob = self.modes(samples.view(B, S, T * 2), draws.generator)
         return PGPOutput(
             traj=traj,
             prob=prob,

@@ -91,7 +91,11 @@ class PGPMember(FamilyMember):
         self.encoder = design.encoder(h.hidden, h.dropout, settings["encoder"])
         self.aggregator = design.aggregator(h.hidden, h.dropout, budgets)
         modes = MODES[h.decoder][h.aggregator](h.num_modes, settings["modes"], budgets.eval_seed)
-        self.decoder = design.decoder(h.num_modes, h.hidden, h.dropout, settings["head"], modes)
+        # PGP's decoder reads the aggregator's context, as wide as its attention.
+        wide = {"context": self.aggregator.attention.width} if h.decoder == "xy" else {}
+        self.decoder = design.decoder(
+            h.num_modes, h.hidden, h.dropout, settings["head"], modes, **wide
+        )
 
     def draws(self, batch: SceneBatch) -> Draws:
         """Samples per target: fewer while fitting (validation only picks the best

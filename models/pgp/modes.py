@@ -1,10 +1,11 @@
 """How PGP turns its decoded samples into N modes (PGP's k-means; MBRM; the lane-path
 ablation's cluster medoids).
 
-Contract: ``modes(samples [B, S, T * 2]) -> (traj [B, K, T, 2], prob [B, K])``, most
+Contract: ``modes(samples [B, S, T * 2], generator=None) -> (traj [B, K, T, 2], prob [B, K])``, most
 probable first, probabilities floored at MIN_MASS and summing to 1. ``KMeansModes``
-(``model.aggregator=kmeans``, PGP's own): k-means on every ``kmeans_stride``-th step, the
-cluster means as modes, probabilities by PGP's Ward ranking (1 / rank) or cluster sizes
+(``model.aggregator=kmeans``, PGP's own): k-means from ``num_modes`` samples drawn at
+random (``generator``: the pass's, seeded at eval) on every ``kmeans_stride``-th step from
+the first, the cluster means as modes, probabilities by PGP's Ward ranking (1 / rank) or cluster sizes
 (always sizes while training: no loss reads them). ``MBRMModes`` (``model.aggregator=mbrm``,
 an inference-time switch of a trained member): the project's default MBRM solver on the
 same samples with uniform weights; training keeps k-means, whose means the loss reads.
@@ -27,8 +28,8 @@ from models.layers import MIN_MASS, batched_kmeans, cluster_means
 
 @dataclass
 class KMeansSettings:
-    kmeans_iters: int = setting(10, ge=0)
-    kmeans_stride: int = setting(3, ge=1)  # k-means on every 3rd step, as PGP
+    kmeans_iters: int = setting(20, ge=0)  # PGP: scikit-learn's KMeans, max_iter=20
+    kmeans_stride: int = setting(3, ge=1)  # k-means on steps 0, 3, 6, 9 (PGP's 0::3)
     probabilities: str = setting("rank", choices=("rank", "size"))  # Ward ranking or sizes
 
 
@@ -131,22 +132,32 @@ def representatives(samples, assign, centres, kind: str) -> torch.Tensor:
 
 class Modes(nn.Module):
     """Every modes part is built from (num_modes, its settings, seed); the seed is the MBRM
-    solver's (k-means is deterministic)."""
+    solver's (k-means draws its starts from the pass's generator)."""
 
     def __init__(self, num_modes: int, settings, seed: int = 0):
         super().__init__()
         self.num_modes, self.settings = num_modes, settings
 
 
+def random_starts(points: torch.Tensor, k: int, generator=None) -> torch.Tensor:
+    """k distinct rows of each sample's points [B, S, D], drawn uniformly -> [B, k, D]:
+    scikit-learn's init="random", which PGP uses (farthest points would start from the
+    outliers)."""
+    B, S, D = points.shape
+    order = torch.rand(B, S, generator=generator, device=points.device).argsort(dim=1)
+    return points.gather(1, order[:, :k, None].expand(-1, -1, D))
+
+
 class KMeansModes(Modes):
-    def forward(self, samples: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, samples: torch.Tensor, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
         B, S, _ = samples.shape
         K, T, h = self.num_modes, FUTURE_STEPS, self.settings
-        coarse = samples.detach().view(B, S, T, 2)[:, :, h.kmeans_stride - 1 :: h.kmeans_stride]
-        assign, size, centres = batched_kmeans(coarse.flatten(2), K, h.kmeans_iters)
+        coarse = samples.detach().view(B, S, T, 2)[:, :, :: h.kmeans_stride].flatten(2)
+        starts = random_starts(coarse, K, generator)
+        assign, size, centres = batched_kmeans(coarse, K, h.kmeans_iters, starts)
         modes = cluster_means(samples, assign, K)
         if (size == 0).any():  # an emptied cluster: the sample nearest its centre
-            nearest = torch.cdist(centres, coarse.flatten(2)).argmin(-1)  # [B, K]
+            nearest = torch.cdist(centres, coarse).argmin(-1)  # [B, K]
             fallback = samples.gather(1, nearest.unsqueeze(-1).expand(-1, -1, T * 2))
             modes = torch.where((size > 0).unsqueeze(-1), modes, fallback)
         if h.probabilities == "rank" and not self.training:
@@ -167,9 +178,9 @@ class MBRMModes(KMeansModes):
 
         self.mbrm = get_sampler("mbrm", seed=seed)
 
-    def forward(self, samples: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, samples: torch.Tensor, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
         if self.training:
-            return super().forward(samples)
+            return super().forward(samples, generator)
         samples = samples.view(*samples.shape[:2], FUTURE_STEPS, 2)
         weight = torch.full(samples.shape[:2], 1.0 / samples.shape[1], dtype=samples.dtype)
         selection = self.mbrm(samples.detach(), weight.to(samples.device), self.num_modes)
