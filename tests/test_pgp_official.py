@@ -26,17 +26,14 @@ def test_official_scale_has_the_official_settings():
     assert (cfg.model.max_epochs, cfg.data.batch_size) == (100, 32)
     assert (xy.hidden, xy.num_modes, xy.lr, xy.weight_decay) == (32, 10, 1e-3, 0.01)
     assert (xy.schedule.kind, xy.schedule.step_epochs, xy.schedule.gamma) == ("step", 10, 0.5)
-    budgets = xy.traversal
-    assert (budgets.samples_train, budgets.samples_val, budgets.samples_eval) == (1000,) * 3
-    assert (budgets.max_traversal, budgets.attention_heads, budgets.attention_width) == (15, 32, 128)
+    t = xy.traversal
+    assert (t.samples_train, t.samples_val, t.samples_eval) == (1000,) * 3
+    assert (t.max_traversal, t.attention_heads, t.attention_width) == (15, 32, 128)
     assert (xy.head.latent_dim, xy.head.decoder_hidden) == (5, 128)
     assert (xy.modes.kmeans_iters, xy.modes.kmeans_stride) == (20, 3)
-    assert (xy.encoder.gat_layers, xy.encoder.graph_attention, xy.encoder.embedding) == (
-        2,
-        "pgp",
-        16,
-    )
-    assert xy.encoder.lane_stride == 1  # the node GRU reads every pose
+    encoder = xy.encoder
+    assert (encoder.gat_layers, encoder.graph_attention, encoder.embedding) == (2, "pgp", 16)
+    assert encoder.lane_stride == 1  # the node GRU reads every pose
     assert (xy.loss.w_modes, xy.loss.w_policy) == (1.0, 0.5)
 
 
