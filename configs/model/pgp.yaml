@@ -3,7 +3,7 @@ scale: demo          # demo: CPU demo settings; official: the official repositor
 decoder: xy          # xy: PGP's latent-variable xy decoder + k-means; path: the lane-path ablation
 aggregator: kmeans   # samples -> modes at inference: kmeans (PGP's own) or mbrm (xy decoder)
 epochs:              # training length per decoder (demo: on the demo world, CPU)
-  xy: ${by_scale:4,100}
+  xy: ${by_scale:32,100}
   path: 12
 max_epochs: ${model.epochs.${model.decoder}}
 batch_size: ${by_scale:64,32}  # training batch (train.yaml passes it to data.batch_size; PGP: 32)
@@ -32,7 +32,7 @@ module:
       max_traversal: 15    # nodes per sampled traversal (PGP: horizon 15)
       # One sample count in training, validation and eval: the loss trains the estimator
       # (k-means means of that many samples) that the proposals use. PGP: 1000 everywhere.
-      samples_train: ${by_scale:200,1000}
+      samples_train: ${by_scale:64,1000}
       samples_val: ${model.module.xy.traversal.samples_train}
       samples_eval: ${model.module.xy.traversal.samples_train}
       eval_seed: 0         # fixed sampling seed at eval, so deterministic members repeat exactly
