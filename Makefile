@@ -4,7 +4,9 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat requirements.txt | cksum | cut -d' ' -f1)
 
-.PHONY: setup demo extras test test-all test-slurm lint format bench clean
+CURVE_EPOCHS := [4,8,16,32,48]
+
+.PHONY: setup demo extras curves test test-all test-slurm lint format bench clean
 
 $(STAMP): requirements.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -32,6 +34,13 @@ test-slurm: setup
 	$(PY) -m pip install -q -r requirements-slurm.txt
 	$(PY) -m pytest -q -m "" tests/test_train.py -k submitit
 
+# Each family's learning curve on the demo world (one member per training length, as the
+# demo trains it): what the demo's epochs were chosen from.
+curves: setup
+	for model in lapred pgp laformer; do \
+	  $(PY) -m experiments.learning_curve model=$$model epochs='$(CURVE_EPOCHS)' || exit 1; \
+	done
+
 lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
@@ -46,7 +55,7 @@ format: setup
 # and the devkit's own constant-velocity file), and the
 # lane-path decoder ablation (its own world copy and 2 seeds a family under artifacts/path).
 SELECTOR_POOL := [predictions/val/3x_pgp.json,predictions/val/3x_lapred.json,predictions/val/3x_laformer.json,devkit/val/cv_preds.json]
-extras: demo
+extras: demo curves
 	$(PY) -m data.synthetic.devkit_baselines --dataroot artifacts/worlds/demo-seed0
 	$(PY) -m data.synthetic.stats --dataroot artifacts/worlds/demo-seed0 --out artifacts/results/world_stats/results.json
 	$(PY) evaluate.py experiment=paper_sensitivity force=true

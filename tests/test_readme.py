@@ -13,7 +13,8 @@ import pytest
 import demo
 from common.errors import UsageError
 from data.synthetic import stats
-from experiments import diversity, member_report
+from bench import fresh_clone
+from experiments import diversity, learning_curve, member_report
 from experiments.registry import experiment
 from tools.readme import BLOCK, DOCUMENTS, README, REPO, RESULTS, blocks, collect, render, strip
 
@@ -22,6 +23,11 @@ REPORTS = {  # result files that are not evaluate.py experiments -> their markdo
     "world_stats": stats.markdown,
     "members": member_report.markdown,
     "diversity": diversity.markdown,
+    "fresh_clone": fresh_clone.markdown,
+    **{
+        f"learning_curve-{model}": learning_curve.markdown
+        for model in ("lapred", "pgp", "laformer")
+    },
 }
 BLOCKS = [(doc, m.group(2)) for doc in DOCUMENTS for m in BLOCK.finditer(doc.read_text())]
 
