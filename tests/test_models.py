@@ -185,6 +185,9 @@ def test_checkpoint_round_trip_weights_only(name, tmp_path):
 
 def model_config(name: str):
     """configs/model/<name>.yaml as composed under ``model`` (its interpolations need that)."""
+    from common.scale import register
+
+    register()  # the ${by_scale:DEMO,OFFICIAL} resolver
     return OmegaConf.create({"model": OmegaConf.load(CONFIG_DIR / f"{name}.yaml")}).model
 
 

@@ -5,8 +5,9 @@ Contract: ``aggregator(batch, scene) -> LaneScores`` (xy) or ``-> Routes`` (path
 give per future step a distribution over the lane vectors (lane_log_prob [B, T, V],
 trained on the dense per-step lane label). ``DenseLaneAggregator`` (LAformer's): every
 vector is scored at every step from [target, vector, the vector after attending to the
-target]; the top-k vectors of every step, with their scores, are aggregated by cross
-attention into the target's context [B, 2D] = [target, attended]. ``RouteAggregator``
+target's own encoding, a multi-head transformer decoder layer]; the top-k vectors of every
+step, with their scores, are aggregated by another decoder layer (the target as its
+query) into the target's context [B, 2D] = [target, target + attended]. ``RouteAggregator``
 (the lane-path ablation's): one query per step scores the vectors; each candidate route
 collects the score mass of the vectors along it step by step (its evidence and that
 step's context), and a route embedding (with path cues and what comes up along it) gives
@@ -23,24 +24,25 @@ from torch_geometric.utils import to_dense_batch
 
 from common.settings import setting
 from data.batch import FUTURE_STEPS, SceneBatch
-from models.laformer.encoder import Scene
+from models.laformer.encoder import LaneScene, Scene
 from models.laformer.routes import (
     EVENT_FEATURES,
     candidate_routes,
     events_along,
     vectors_on_paths,
 )
+from models.laformer.transformer import LaneGroups, LaneLayer, SetLayer
 from models.lane_path import CUE_FEATURES, path_cues
-from models.layers import MLP, NEG_INF, CrossAttention
+from models.layers import MLP, NEG_INF
 
 _MASS_FLOOR = 1e-4  # keeps log(score mass) finite on a route the scoring ignores
 
 
 @dataclass
 class DenseScoringSettings:
-    topk: int = setting(
-        4, ge=0
-    )  # lane vectors per future step aggregated (LAformer: 4 for 10 modes)
+    topk: int = setting(4, ge=0)  # lane vectors per step aggregated (LAformer: 4 for 10 modes)
+    heads: int = setting(2, ge=1)  # attention heads of its decoder layers (LAformer: 32)
+    lane_self_attention: bool = True  # the scoring layer's first branch (LAformer's)
 
 
 @dataclass
@@ -51,7 +53,8 @@ class RouteScoringSettings:
 @dataclass
 class LaneScores:
     lane_log_prob: torch.Tensor  # [B, T, V] per-step distribution over lane vectors
-    context: torch.Tensor  # [B, 2D] [target, the top-k vectors attended]
+    context: torch.Tensor  # [B, 2D] [target, the target after attending to the top-k]
+    lane_mask: torch.Tensor  # [B, V] real (unpadded) vectors
 
 
 @dataclass
@@ -70,52 +73,60 @@ class Routes:
     route_logits: torch.Tensor  # [B, C] unusable routes at NEG_INF
 
 
+def layer_mlp(in_dim: int, out_dim: int) -> nn.Sequential:
+    """Linear -> LayerNorm -> ReLU (LAformer's MLP block)."""
+    return nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
+
+
 class DenseLaneAggregator(nn.Module):
     def __init__(self, hidden: int, dropout: float, settings: DenseScoringSettings):
         super().__init__()
-        D = hidden
-        self.topk = settings.topk
-        # Dense lane-aware scoring: per vector, T logits from [target, vector, the vector
-        # after attending to the agents].
-        # Each vector attends to the target's own encoding (LAformer's dense-label cross
-        # attention); with that single key the softmax is 1 and the update is the
-        # target's projected value, added to every vector before a LayerNorm.
-        self.lane_att_value = nn.Linear(D, D)
-        self.lane_att_norm = nn.LayerNorm(D)
-        self.dense_hidden = MLP(3 * D, D, D, dropout)
+        D, s = hidden, settings
+        self.topk = s.topk
+        # Dense lane-aware scoring: each vector, after a decoder layer that attends to the
+        # target's own encoding (its lane self-attention first), and [target, vector,
+        # attended vector] through LAformer's DecoderResCat: T logits per vector.
+        self.lane_attention = LaneLayer(D, s.heads, D, dropout, s.lane_self_attention, one_key=True)
+        self.dense_hidden = layer_mlp(3 * D, D)
         self.dense_out = nn.Linear(4 * D, FUTURE_STEPS)
         # The top-k vectors of every step (with their log-scores) -> the target's context.
-        self.topk_proj = MLP(D + 1, D, D, dropout)
-        self.aggregate = CrossAttention(D, dropout)
+        self.topk_proj = layer_mlp(D + 1, D)
+        self.aggregate = SetLayer(D, s.heads, D, dropout, one_query=True)
 
-    def forward(self, batch: SceneBatch, scene: Scene) -> LaneScores:
-        target, lanes, lane_mask = scene.target, scene.lanes, scene.lane_mask
-        lane_log_prob = self.dense_lane_scores(scene.local, target, lanes, lane_mask)
-        context = torch.cat(
-            [target, self.lane_context(target, lanes, lane_mask, lane_log_prob)], -1
-        )
-        return LaneScores(lane_log_prob, context)
+    def forward(self, batch: SceneBatch, scene: LaneScene) -> LaneScores:
+        target, lanes, groups = scene.target, scene.lanes, scene.groups
+        lane_log_prob = self.dense_lane_scores(scene.local, target, lanes, groups)
+        context = torch.cat([target, self.lane_context(target, lanes, groups, lane_log_prob)], -1)
+        return LaneScores(lane_log_prob, context, groups.dense_mask)
 
-    def dense_lane_scores(self, local, target, lanes, lane_mask):
-        """Per-step log-probabilities over the lane vectors [B, T, V]."""
-        B, V, D = lanes.shape
-        attended = self.lane_att_norm(lanes + self.lane_att_value(local).unsqueeze(1))
-        features = torch.cat([target.unsqueeze(1).expand(B, V, D), lanes, attended], dim=-1)
+    def dense_lane_scores(self, local, target, lanes, groups: LaneGroups):
+        """Per-step log-probabilities over each sample's lane vectors [B, T, V]."""
+        B = target.shape[0]
+        memory = local.unsqueeze(1)
+        attended = lanes + self.lane_attention(lanes, groups, memory, memory.new_ones(B, 1) > 0)
+        features = torch.cat([target[groups.batch], lanes, attended], dim=-1)
         logits = self.dense_out(torch.cat([features, self.dense_hidden(features)], dim=-1))
-        logits = logits.transpose(1, 2).masked_fill(~lane_mask.unsqueeze(1), NEG_INF)
-        return torch.log_softmax(logits, dim=-1)
+        padded, mask = to_dense_batch(logits, groups.batch, fill_value=NEG_INF, batch_size=B)
+        padded = padded.masked_fill(~mask.unsqueeze(-1), NEG_INF)  # every padded slot
+        return torch.log_softmax(padded.transpose(1, 2), dim=-1)
 
-    def lane_context(self, target, lanes, lane_mask, lane_log_prob) -> torch.Tensor:
-        """The target's context from the top-k vectors of every step [B, D]."""
+    def lane_context(self, target, lanes, groups: LaneGroups, lane_log_prob) -> torch.Tensor:
+        """The target after attending to the top-k vectors of every step (LAformer: the
+        target plus a decoder layer's output) [B, D]."""
         B, T, V = lane_log_prob.shape
         k = min(self.topk, V)
-        if k == 0:
-            return torch.zeros_like(target)
+        if k == 0:  # no lane vectors in the batch
+            return target
         score, index = lane_log_prob.topk(k, dim=-1)  # [B, T, k]
-        picked = lanes.gather(1, index.flatten(1).unsqueeze(-1).expand(-1, -1, lanes.shape[-1]))
-        valid = lane_mask.gather(1, index.flatten(1))  # fewer than k real vectors: padding
+        counts = groups.dense_mask.sum(1)
+        start = torch.cumsum(counts, 0) - counts
+        valid = index < counts.view(B, 1, 1)  # fewer than k real vectors: padding
+        rows = (start.view(B, 1, 1) + index).clamp(max=lanes.shape[0] - 1)
+        picked = lanes[rows.flatten(1)]  # [B, T * k, D]
         tokens = self.topk_proj(torch.cat([picked, score.flatten(1).unsqueeze(-1)], dim=-1))
-        return self.aggregate(target.unsqueeze(1), tokens, valid).squeeze(1)
+        query = target.unsqueeze(1)
+        attended = self.aggregate.to_set(query, query.new_ones(B, 1) > 0, tokens, valid.flatten(1))
+        return target + attended.squeeze(1)
 
 
 class RouteAggregator(nn.Module):

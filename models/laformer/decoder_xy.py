@@ -24,7 +24,7 @@ from torch_geometric.utils import to_dense_batch
 from common.settings import setting
 from data.batch import FUTURE_STEPS, SceneBatch
 from models.laformer.aggregator import LaneScores
-from models.laformer.encoder import Scene
+from models.laformer.encoder import LaneScene
 from models.layers import MLP, POSITION_SCALE, maybe_dropout
 from models.member import MemberOutput
 
@@ -79,10 +79,10 @@ class LaplaceGRUDecoder(nn.Module):
             self.refine_gru = nn.GRU(D, D, batch_first=True)
             self.delta = Head(4 * D, D, 2, dropout)
 
-    def forward(self, batch: SceneBatch, scene: Scene, scores: LaneScores) -> LAformerOutput:
+    def forward(self, batch: SceneBatch, scene: LaneScene, scores: LaneScores) -> LAformerOutput:
         h = self.settings
         B, Fm, T = batch.size, self.num_modes, FUTURE_STEPS
-        local, keep, lane_mask = scene.local, scene.keep, scene.lane_mask
+        local, keep, lane_mask = scene.local, scene.keep, scores.lane_mask
         lane_log_prob, context = scores.lane_log_prob, scores.context
         D = local.shape[-1]
         modes = self.mode_proj(context).view(B, Fm, D)
@@ -100,27 +100,26 @@ class LaplaceGRUDecoder(nn.Module):
 
         traj, summary = loc, out[:, -1]
         if h.refine:  # second stage: encode the whole trajectory, past and predicted
-            past = (batch.hist[..., :2] * batch.hist_mask.unsqueeze(-1)).repeat_interleave(Fm, 0)
-            full = torch.cat([past, loc.reshape(B * Fm, T, 2)], dim=1) / POSITION_SCALE
-            embed = self.traj_embed(full)
-            embed = self.traj_embed2(embed) + embed
-            stage_two, _ = self.refine_gru(embed)
+            stage_two = self.encode_trajectory(batch, loc.reshape(B * Fm, T, 2))
             summary = stage_two[:, -1]
-            delta_in = torch.cat(
-                [
-                    out,
-                    stage_two[:, -T:],
-                    step_in.expand(B * Fm, T, D),
-                    h0[0].unsqueeze(1).expand(B * Fm, T, D),
-                ],
-                dim=-1,
-            )
-            traj = loc + (self.delta(delta_in) * POSITION_SCALE).view(B, Fm, T, 2)
+            # delta's first layer on [out, stage two, mode input, local], its weight split
+            # by part: the last two are the same at every step, so they go in once.
+            first = self.delta[0]
+            w = first.weight.split(D, dim=1)
+            once = step_in[:, 0] @ w[2].T + h0[0] @ w[3].T + first.bias
+            hidden = out @ w[0].T + stage_two @ w[1].T + once.unsqueeze(1)
+            for layer in list(self.delta)[1:]:
+                hidden = layer(hidden)
+            traj = loc + (hidden * POSITION_SCALE).view(B, Fm, T, 2)
         # Mode scores from [local, mode embedding] (LAformer), the last state of the GRU
         # that encoded the mode's trajectory (the refinement's, when it runs) and how the
         # dense lane scores rate the mode: at every step, the score of the lane vector
-        # nearest the mode, and how near it is.
-        agreement = self.lane_agreement(batch, keep, traj.detach(), lane_log_prob, lane_mask)
+        # nearest the mode, and how near it is. A fixed input: as in LAformer, the mode
+        # loss reaches neither the trajectories nor the dense lane scorer.
+        with torch.no_grad():
+            agreement = self.lane_agreement(
+                batch, keep, traj.detach(), lane_log_prob.detach(), lane_mask
+            )
         score_in = [local.unsqueeze(1).expand(B, Fm, D), modes, summary.view(B, Fm, D), agreement]
         mode_logits = self.pi(torch.cat(score_in, dim=-1))
         return LAformerOutput(
@@ -134,6 +133,21 @@ class LaplaceGRUDecoder(nn.Module):
             keep=keep,
             refined=h.refine,
         )
+
+    def encode_trajectory(self, batch: SceneBatch, loc: torch.Tensor) -> torch.Tensor:
+        """The second stage's GRU over each mode's [past, predicted] points (loc [B*F, T, 2],
+        metres) -> its states at the predicted steps [B*F, T, D]. The past is the same for
+        every mode of a sample, so its part of the GRU runs once per sample."""
+        Fm = self.num_modes
+        past = batch.hist[..., :2] * batch.hist_mask.unsqueeze(-1)
+
+        def embed(points):
+            e = self.traj_embed(points / POSITION_SCALE)
+            return self.traj_embed2(e) + e
+
+        _, after_past = self.refine_gru(embed(past))
+        stage_two, _ = self.refine_gru(embed(loc), after_past.repeat_interleave(Fm, 1))
+        return stage_two
 
     @staticmethod
     def lane_agreement(batch, keep, traj, lane_log_prob, lane_mask) -> torch.Tensor:

@@ -2,9 +2,10 @@
 the named terms.
 
 Contract: ``loss(batch, out) -> {term: scalar}`` with "loss" the weighted sum that is
-optimised. ``LAformerLoss`` (xy) is LAformer's: the Laplace NLL of the best (refined) mode,
-a soft-target cross-entropy over the modes, the dense lane NLL and the refinement's offset
-regression. ``LAformerPathLoss`` (the lane-path ablation): the same over (route, mode)
+optimised. ``LAformerLoss`` (xy) is LAformer's, reduced as its code does: the Laplace NLL
+of the best (refined) mode (summed over x and y, averaged over the steps), a soft-target
+cross-entropy over the modes, the dense lane NLL (summed over the steps) and the
+refinement's offset regression (averaged over the steps). ``LAformerPathLoss`` (the lane-path ablation): the same over (route, mode)
 pairs of the right routes, plus the route classification.
 """
 
@@ -25,17 +26,39 @@ from models.layers import pick_mode, weighted_sum
 
 
 def laplace_nll(loc: torch.Tensor, scale: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Mean over every coordinate (the lane-path ablation's)."""
     return (torch.log(2 * scale) + (x - loc).abs() / scale).mean()
 
 
-def dense_lane_nll(batch: SceneBatch, keep: torch.Tensor, lane_log_prob: torch.Tensor):
-    """NLL of the per-step lane label (the vector nearest the ground truth at each step)
-    under lane_log_prob [B, T, V] over the encoded vectors keep [Nv]."""
+def laplace_nll_xy(loc: torch.Tensor, scale: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """LAformer's: summed over x and y, averaged over the steps and samples."""
+    return (torch.log(2 * scale) + (x - loc).abs() / scale).sum(-1).mean()
+
+
+def step_lane_nll(batch: SceneBatch, keep: torch.Tensor, lane_log_prob: torch.Tensor):
+    """[B, T] NLL of the per-step lane label (the vector nearest the ground truth at each
+    step) under lane_log_prob [B, T, V] over the encoded vectors keep [Nv], and [B, T]
+    whether the step has a label among them."""
     label, _ = to_dense_batch(batch.vec_label[keep], batch.vec_batch[keep], batch_size=batch.size)
     label = label.transpose(1, 2).to(lane_log_prob.dtype)  # [B, T, V]
-    has_label = label.sum(-1) > 0
+    return -(label * lane_log_prob).sum(-1), label.sum(-1) > 0
+
+
+def dense_lane_nll(batch: SceneBatch, keep: torch.Tensor, lane_log_prob: torch.Tensor):
+    """The step NLL averaged over the labelled steps (the lane-path ablation's)."""
+    nll, has_label = step_lane_nll(batch, keep, lane_log_prob)
     if has_label.any():
-        return -(label * lane_log_prob).sum(-1)[has_label].mean()
+        return nll[has_label].mean()
+    return lane_log_prob.sum() * 0.0
+
+
+def summed_lane_nll(batch: SceneBatch, keep: torch.Tensor, lane_log_prob: torch.Tensor):
+    """LAformer's: the step NLL summed over a sample's labelled steps, averaged over the
+    samples with a label."""
+    nll, has_label = step_lane_nll(batch, keep, lane_log_prob)
+    labelled = has_label.any(1)
+    if labelled.any():
+        return (nll * has_label).sum(1)[labelled].mean()
     return lane_log_prob.sum() * 0.0
 
 
@@ -51,10 +74,10 @@ class LAformerLoss:
         # LAformer's best mode: the least summed displacement of the (refined) trajectory.
         l2 = (out.traj.detach() - gt.unsqueeze(1)).norm(dim=-1).sum(-1)  # [B, F]
         best = l2.argmin(dim=1)
-        laplace = laplace_nll(pick_mode(out.traj, best), pick_mode(out.scale, best), gt)
+        laplace = laplace_nll_xy(pick_mode(out.traj, best), pick_mode(out.scale, best), gt)
         soft = torch.softmax(-l2 / T, dim=-1)
         mode = -(soft * F.log_softmax(out.mode_logits, -1)).sum(-1).mean()
-        lane = dense_lane_nll(batch, out.keep, out.lane_log_prob)
+        lane = summed_lane_nll(batch, out.keep, out.lane_log_prob)
         terms = dict(laplace=laplace, mode=mode, lane=lane)
         loss = self.w_laplace * laplace + self.w_mode * mode + self.w_lane * lane
         if out.refined:
