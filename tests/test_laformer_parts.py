@@ -169,3 +169,29 @@ def test_mode_loss_does_not_reach_the_dense_lane_scores():
     out = model.decoder(batch, scene, dataclasses.replace(scores, lane_log_prob=leaf))
     (grad,) = torch.autograd.grad(out.mode_logits.sum(), leaf, allow_unused=True)
     assert grad is None or grad.abs().max() == 0
+
+
+def test_split_layers_equal_the_layers_on_the_concatenation():
+    """linear_on_parts and the refinement's trajectory GRU (past once per sample) compute
+    what LAformer's layers compute on the concatenated inputs."""
+    from models.laformer.aggregator import linear_on_parts
+    from models.laformer.member import LAformerMember
+    from models.layers import POSITION_SCALE
+
+    torch.manual_seed(3)
+    linear = nn.Linear(2 + 3 + 4, 5)
+    per_sample, a, b = torch.randn(2, 2), torch.randn(6, 3), torch.randn(6, 4)
+    batch = torch.tensor([0, 0, 1, 1, 1, 0])
+    expected = linear(torch.cat([per_sample[batch], a, b], -1))
+    torch.testing.assert_close(linear_on_parts(linear, per_sample, [a, b], batch), expected)
+
+    decoder = LAformerMember(hidden=16).decoder
+    data = random_batch(2, seed=6)
+    F, T = decoder.num_modes, FUTURE_STEPS
+    loc = torch.randn(2 * F, T, 2) * 5
+    past = (data.hist[..., :2] * data.hist_mask.unsqueeze(-1)).repeat_interleave(F, 0)
+    full = torch.cat([past, loc], 1) / POSITION_SCALE
+    embed = decoder.traj_embed(full)
+    whole, _ = decoder.refine_gru(decoder.traj_embed2(embed) + embed)
+    got = decoder.encode_trajectory(data, loc)
+    torch.testing.assert_close(got, whole[:, -T:], atol=1e-5, rtol=1e-5)

@@ -73,6 +73,17 @@ class Routes:
     route_logits: torch.Tensor  # [B, C] unusable routes at NEG_INF
 
 
+def linear_on_parts(linear: nn.Linear, per_sample, rows: list[torch.Tensor], batch) -> torch.Tensor:
+    """``linear(cat([per_sample[batch], *rows], -1))`` without the concatenation: its weight
+    split by part, the per-sample part [B, .] projected once per sample. rows: [N, .]."""
+    widths = [per_sample.shape[-1], *(r.shape[-1] for r in rows)]
+    weights = linear.weight.split(widths, dim=1)
+    out = (per_sample @ weights[0].T + linear.bias)[batch]
+    for row, weight in zip(rows, weights[1:], strict=True):
+        out = out + row @ weight.T
+    return out
+
+
 def layer_mlp(in_dim: int, out_dim: int) -> nn.Sequential:
     """Linear -> LayerNorm -> ReLU (LAformer's MLP block)."""
     return nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
@@ -104,10 +115,11 @@ class DenseLaneAggregator(nn.Module):
         B = target.shape[0]
         memory = local.unsqueeze(1)
         attended = lanes + self.lane_attention(lanes, groups, memory, memory.new_ones(B, 1) > 0)
-        features = torch.cat([target[groups.batch], lanes, attended], dim=-1)
-        logits = self.dense_out(torch.cat([features, self.dense_hidden(features)], dim=-1))
-        padded, mask = to_dense_batch(logits, groups.batch, fill_value=NEG_INF, batch_size=B)
-        padded = padded.masked_fill(~mask.unsqueeze(-1), NEG_INF)  # every padded slot
+        # DecoderResCat on [target, vector, attended]: out([x, hidden(x)]).
+        first, norm_relu = self.dense_hidden[0], self.dense_hidden[1:]
+        hidden = norm_relu(linear_on_parts(first, target, [lanes, attended], groups.batch))
+        logits = linear_on_parts(self.dense_out, target, [lanes, attended, hidden], groups.batch)
+        padded, _ = to_dense_batch(logits, groups.batch, fill_value=NEG_INF, batch_size=B)
         return torch.log_softmax(padded.transpose(1, 2), dim=-1)
 
     def lane_context(self, target, lanes, groups: LaneGroups, lane_log_prob) -> torch.Tensor:

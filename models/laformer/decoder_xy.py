@@ -28,6 +28,8 @@ from models.laformer.encoder import LaneScene
 from models.layers import MLP, POSITION_SCALE, maybe_dropout
 from models.member import MemberOutput
 
+_FAR = 1e6  # metres: where padded lane slots are put when looking for the nearest vector
+
 
 @dataclass
 class XYDecoderSettings:
@@ -160,11 +162,19 @@ class LaplaceGRUDecoder(nn.Module):
         )
         if centres.shape[1] == 0:
             return traj.new_zeros(B, Fm, 2 * T)
-        gap = torch.cdist(traj.reshape(B, Fm * T, 2), centres)
-        gap = gap.masked_fill(~lane_mask.unsqueeze(1), float("inf"))
-        dist, nearest = gap.min(-1)  # [B, F * T]
-        score = lane_log_prob.gather(2, nearest.view(B, Fm, T).transpose(1, 2))  # [B, T, F]
+        # Padding slots sit far away, so they are never the nearest of a real vector.
+        centres = torch.where(lane_mask.unsqueeze(-1), centres, centres.new_tensor(_FAR))
+        cx, cy = centres[..., 0].unsqueeze(1), centres[..., 1].unsqueeze(1)  # [B, 1, V]
+        squared, nearest = [], []
+        for t in range(T):  # step by step: [B, F, V] stays small (the whole is ~4 M floats)
+            dx, dy = traj[:, :, t, 0:1] - cx, traj[:, :, t, 1:2] - cy
+            d2, index = (dx * dx + dy * dy).min(-1)  # [B, F]
+            squared.append(d2)
+            nearest.append(index)
+        dist = torch.stack(squared, -1).sqrt()  # [B, F, T]
+        nearest = torch.stack(nearest, 1)  # [B, T, F]
+        score = lane_log_prob.gather(2, nearest).transpose(1, 2)  # [B, F, T]
         has = lane_mask.any(1).view(B, 1, 1)
-        score = (score.transpose(1, 2).clamp(min=-10.0) / 5.0) * has
-        dist = (dist.view(B, Fm, T).clamp(max=10.0) / 5.0) * has
+        score = (score.clamp(min=-10.0) / 5.0) * has
+        dist = (dist.clamp(max=10.0) / 5.0) * has
         return torch.cat([score, dist], dim=-1)
