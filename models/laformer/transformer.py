@@ -5,9 +5,11 @@ Contract: ``LaneGroups.of(batch_index, B)`` lays out packed rows [N, D] (sorted 
 as a few padded groups of samples with similar row counts: ``pad`` -> per group
 [b, L, D], ``unpad`` -> [N, D]. Self-attention over all lane vectors of a sample costs
 their number squared; padded to the batch's largest sample it would cost three times
-what the samples need, in four groups 1.4 times. ``DecoderLayer`` is self-attention,
-cross-attention to a memory, feed-forward, each a residual branch then a LayerNorm; its
-callers pick the layouts (``attend_lanes``, ``attend_dense``). Dropout lives in
+what the samples need, in four groups 1.4 times (measured on the demo world).
+``DecoderLayer`` is self-attention, cross-attention to a memory, feed-forward, each a
+residual branch then a LayerNorm: ``LaneLayer`` with the lane vectors as its queries (a
+per-sample set as memory), ``SetLayer`` with a per-sample set (agents, the target) as its
+queries (another set, or the lane vectors, as memory). Dropout lives in
 nn.Dropout modules on the branches (models/layers.py: MC dropout toggles exactly those),
 so the attention weights themselves are not dropped.
 """
