@@ -11,9 +11,9 @@ import re
 import pytest
 
 import demo
+from bench import fresh_clone
 from common.errors import UsageError
 from data.synthetic import stats
-from bench import fresh_clone
 from experiments import diversity, learning_curve, member_report
 from experiments.registry import experiment
 from tools.readme import BLOCK, DOCUMENTS, README, REPO, RESULTS, blocks, collect, render, strip

@@ -24,9 +24,11 @@ from torch_geometric.utils import to_dense_batch
 from common.settings import setting
 from data.batch import FUTURE_STEPS, SceneBatch
 from models.laformer.aggregator import LaneScores
-from models.laformer.encoder import Scene
+from models.laformer.encoder import LaneScene
 from models.layers import MLP, POSITION_SCALE, maybe_dropout
 from models.member import MemberOutput
+
+_FAR = 1e6  # metres: where padded lane slots are put when looking for the nearest vector
 
 
 @dataclass
@@ -79,10 +81,10 @@ class LaplaceGRUDecoder(nn.Module):
             self.refine_gru = nn.GRU(D, D, batch_first=True)
             self.delta = Head(4 * D, D, 2, dropout)
 
-    def forward(self, batch: SceneBatch, scene: Scene, scores: LaneScores) -> LAformerOutput:
+    def forward(self, batch: SceneBatch, scene: LaneScene, scores: LaneScores) -> LAformerOutput:
         h = self.settings
         B, Fm, T = batch.size, self.num_modes, FUTURE_STEPS
-        local, keep, lane_mask = scene.local, scene.keep, scene.lane_mask
+        local, keep, lane_mask = scene.local, scene.keep, scores.lane_mask
         lane_log_prob, context = scores.lane_log_prob, scores.context
         D = local.shape[-1]
         modes = self.mode_proj(context).view(B, Fm, D)
@@ -100,27 +102,26 @@ class LaplaceGRUDecoder(nn.Module):
 
         traj, summary = loc, out[:, -1]
         if h.refine:  # second stage: encode the whole trajectory, past and predicted
-            past = (batch.hist[..., :2] * batch.hist_mask.unsqueeze(-1)).repeat_interleave(Fm, 0)
-            full = torch.cat([past, loc.reshape(B * Fm, T, 2)], dim=1) / POSITION_SCALE
-            embed = self.traj_embed(full)
-            embed = self.traj_embed2(embed) + embed
-            stage_two, _ = self.refine_gru(embed)
+            stage_two = self.encode_trajectory(batch, loc.reshape(B * Fm, T, 2))
             summary = stage_two[:, -1]
-            delta_in = torch.cat(
-                [
-                    out,
-                    stage_two[:, -T:],
-                    step_in.expand(B * Fm, T, D),
-                    h0[0].unsqueeze(1).expand(B * Fm, T, D),
-                ],
-                dim=-1,
-            )
-            traj = loc + (self.delta(delta_in) * POSITION_SCALE).view(B, Fm, T, 2)
+            # delta's first layer on [out, stage two, mode input, local], its weight split
+            # by part: the last two are the same at every step, so they go in once.
+            first = self.delta[0]
+            w = first.weight.split(D, dim=1)
+            once = step_in[:, 0] @ w[2].T + h0[0] @ w[3].T + first.bias
+            hidden = out @ w[0].T + stage_two @ w[1].T + once.unsqueeze(1)
+            for layer in list(self.delta)[1:]:
+                hidden = layer(hidden)
+            traj = loc + (hidden * POSITION_SCALE).view(B, Fm, T, 2)
         # Mode scores from [local, mode embedding] (LAformer), the last state of the GRU
         # that encoded the mode's trajectory (the refinement's, when it runs) and how the
         # dense lane scores rate the mode: at every step, the score of the lane vector
-        # nearest the mode, and how near it is.
-        agreement = self.lane_agreement(batch, keep, traj.detach(), lane_log_prob, lane_mask)
+        # nearest the mode, and how near it is. A fixed input: as in LAformer, the mode
+        # loss reaches neither the trajectories nor the dense lane scorer.
+        with torch.no_grad():
+            agreement = self.lane_agreement(
+                batch, keep, traj.detach(), lane_log_prob.detach(), lane_mask
+            )
         score_in = [local.unsqueeze(1).expand(B, Fm, D), modes, summary.view(B, Fm, D), agreement]
         mode_logits = self.pi(torch.cat(score_in, dim=-1))
         return LAformerOutput(
@@ -135,6 +136,21 @@ class LaplaceGRUDecoder(nn.Module):
             refined=h.refine,
         )
 
+    def encode_trajectory(self, batch: SceneBatch, loc: torch.Tensor) -> torch.Tensor:
+        """The second stage's GRU over each mode's [past, predicted] points (loc [B*F, T, 2],
+        metres) -> its states at the predicted steps [B*F, T, D]. The past is the same for
+        every mode of a sample, so its part of the GRU runs once per sample."""
+        Fm = self.num_modes
+        past = batch.hist[..., :2] * batch.hist_mask.unsqueeze(-1)
+
+        def embed(points):
+            e = self.traj_embed(points / POSITION_SCALE)
+            return self.traj_embed2(e) + e
+
+        _, after_past = self.refine_gru(embed(past))
+        stage_two, _ = self.refine_gru(embed(loc), after_past.repeat_interleave(Fm, 1))
+        return stage_two
+
     @staticmethod
     def lane_agreement(batch, keep, traj, lane_log_prob, lane_mask) -> torch.Tensor:
         """[B, F, 2T]: per mode and step, the dense log-score of the lane vector nearest
@@ -146,11 +162,19 @@ class LaplaceGRUDecoder(nn.Module):
         )
         if centres.shape[1] == 0:
             return traj.new_zeros(B, Fm, 2 * T)
-        gap = torch.cdist(traj.reshape(B, Fm * T, 2), centres)
-        gap = gap.masked_fill(~lane_mask.unsqueeze(1), float("inf"))
-        dist, nearest = gap.min(-1)  # [B, F * T]
-        score = lane_log_prob.gather(2, nearest.view(B, Fm, T).transpose(1, 2))  # [B, T, F]
+        # Padding slots sit far away, so they are never the nearest of a real vector.
+        centres = torch.where(lane_mask.unsqueeze(-1), centres, centres.new_tensor(_FAR))
+        cx, cy = centres[..., 0].unsqueeze(1), centres[..., 1].unsqueeze(1)  # [B, 1, V]
+        squared, nearest = [], []
+        for t in range(T):  # step by step: [B, F, V] stays small (the whole is ~4 M floats)
+            dx, dy = traj[:, :, t, 0:1] - cx, traj[:, :, t, 1:2] - cy
+            d2, index = (dx * dx + dy * dy).min(-1)  # [B, F]
+            squared.append(d2)
+            nearest.append(index)
+        dist = torch.stack(squared, -1).sqrt()  # [B, F, T]
+        nearest = torch.stack(nearest, 1)  # [B, T, F]
+        score = lane_log_prob.gather(2, nearest).transpose(1, 2)  # [B, F, T]
         has = lane_mask.any(1).view(B, 1, 1)
-        score = (score.transpose(1, 2).clamp(min=-10.0) / 5.0) * has
-        dist = (dist.view(B, Fm, T).clamp(max=10.0) / 5.0) * has
+        score = (score.clamp(min=-10.0) / 5.0) * has
+        dist = (dist.clamp(max=10.0) / 5.0) * has
         return torch.cat([score, dist], dim=-1)
