@@ -256,7 +256,7 @@ def _train(cfg: DictConfig, member_dir: Path, label: str, lock: FolderLock) -> P
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
     from ensemble.proposals import save_proposals
-    from training import Throughput, build_trainer, predict_split
+    from trainer import Throughput, build_trainer, predict_split
 
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)

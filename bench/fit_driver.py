@@ -41,7 +41,11 @@ def main() -> None:
     import demo
     import train
     from common.settings import build
-    from training import Throughput, build_trainer
+
+    try:  # this checkout's name for train.py's Lightning side; older checkouts: training.py
+        from trainer import Throughput, build_trainer
+    except ImportError:
+        from training import Throughput, build_trainer
 
     torch.set_num_threads(1)
     epochs: list[dict] = []

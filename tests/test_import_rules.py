@@ -13,7 +13,7 @@ from common.errors import MbrmError
 
 REPO = Path(__file__).resolve().parents[1]
 LIBRARIES = ("common", "data", "models", "ensemble", "experiments", "sampling", "metrics")
-CLI_LAYER = ("cli", "train", "training", "evaluate", "predict", "demo")
+CLI_LAYER = ("cli", "train", "trainer", "evaluate", "predict", "demo")
 # package -> what it must never import (DESIGN.md's rules, plus the layers above each one)
 FORBIDDEN = {
     "common": {*LIBRARIES} - {"common"},
