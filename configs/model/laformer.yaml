@@ -6,7 +6,7 @@ decoder: xy          # xy: LAformer's Laplace GRU decoder + refinement; path: th
 # src/train.py (Adam lr 1e-3, learning_rate_decay_nuscenes_10: x0.5 every 10 epochs),
 # src/modeling/vectornet.py (agent-lane decoder layers: 8 heads, 1 layer on nuScenes) and
 # src/modeling/laplace_decoder.py (dense scoring and top-k aggregation layers: 32 heads).
-epochs: {xy: "${by_scale:24,100}", path: 8}  # training length per decoder (demo: see docs/members.md)
+epochs: {xy: "${by_scale:32,100}", path: 8}  # training length per decoder (demo: see docs/members.md)
 max_epochs: ${model.epochs.${model.decoder}}
 batch_size: ${by_scale:64,32}  # training batch (train.yaml passes it to data.batch_size)
 module:
