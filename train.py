@@ -31,7 +31,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from common.entry import program
 from common.errors import SettingError, UsageError
 from common.locks import LOCK_FILE, FolderLock
-from common.scale import chosen_scale
+from common.scale import SCALES, chosen_scale
 from common.settings import PathsConfig, build, check_settings, setting, typed
 from data.cache.format import sha256_file
 from data.config import DataConfig
@@ -75,7 +75,7 @@ class ModelConfig:
     name: str = MISSING
     max_epochs: int = setting(MISSING, ge=1)
     batch_size: int = setting(64, ge=1)
-    scale: str = setting("demo", choices=("demo", "official"))
+    scale: str = setting("demo", choices=SCALES)
     module: dict[str, Any] = MISSING
 
 

@@ -23,7 +23,7 @@ SCALES = ("demo", "official")
 
 
 def chosen_scale(root: DictConfig) -> str:
-    model = root.get("model") if "model" in root else None
+    model = root.get("model")
     scale = model.get("scale") if isinstance(model, DictConfig) else root.get("scale")
     if scale not in SCALES:
         raise SettingError(
