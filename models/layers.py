@@ -20,6 +20,7 @@ POSITION_SCALE = 10.0
 NEG_INF = -1e9  # finite, so a fully masked row gives a uniform softmax instead of NaN
 STEP_SECONDS = 0.5  # 2 Hz futures
 MIN_MASS = 1e-4  # probability floor of a proposal: ensembles read zero weight as padding
+EXACT_CDIST = "donot_use_mm_for_euclid_dist"  # torch.cdist's differences, not |a|² - 2ab + |b|²
 
 
 def maybe_dropout(p: float) -> nn.Module:
@@ -35,6 +36,12 @@ class MLP(nn.Sequential):
             nn.Linear(in_dim, hidden), nn.ReLU(), maybe_dropout(dropout), nn.Linear(hidden, out_dim)
         )
 
+    def after_first(self, pre: torch.Tensor) -> torch.Tensor:
+        """The layers after the first Linear, on its output ``pre`` (see concat_linear)."""
+        for layer in list(self)[1:]:
+            pre = layer(pre)
+        return pre
+
 
 def scale_motion(x: torch.Tensor) -> torch.Tensor:
     """Normalise agent-state features (x, y, speed, accel, yaw_rate): positions and speed /10."""
@@ -48,11 +55,32 @@ def with_mask_channel(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return torch.cat([x * m, m], dim=-1)
 
 
+def gather_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x[index]`` for an integer index of any shape: rows of x [N, ...] -> [*index, ...].
+
+    The same values as advanced indexing, through index_select: on CPU several times faster
+    forward, and its backward adds rows (index_add) where indexing's sorts them first."""
+    return x.index_select(0, index.reshape(-1)).view(*index.shape, *x.shape[1:])
+
+
+def concat_linear(linear: nn.Linear, parts: list[tuple[torch.Tensor, torch.Tensor | None]]):
+    """``linear(cat([gather_rows(x, index) for x, index in parts], -1))`` without building
+    the concatenation: the layer is linear, so each part meets its own block of the weight
+    once per row of x and is gathered after (index None: x is used as it is). Parts whose
+    rows repeat (a target per edge, a traversal per sample) are projected once."""
+    widths = [x.shape[-1] for x, _ in parts]
+    out = linear.bias
+    for weight, (x, index) in zip(linear.weight.split(widths, dim=1), parts):
+        projected = x @ weight.T
+        out = out + (projected if index is None else gather_rows(projected, index))
+    return out
+
+
 def last_valid(seq: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """seq [N, L, D] at each row's last valid step (the first step where a row has none)."""
     steps = torch.arange(mask.shape[1], device=mask.device)
     idx = torch.where(mask, steps, torch.zeros_like(steps)).amax(dim=1)
-    return seq[torch.arange(seq.shape[0], device=seq.device), idx]
+    return seq.gather(1, idx.view(-1, 1, 1).expand(-1, 1, seq.shape[2])).squeeze(1)
 
 
 class ConvLSTMEncoder(nn.Module):
@@ -197,7 +225,8 @@ def batched_kmeans(
         ones = points.new_ones(B, S)
         previous = None
         for done in range(iters + 1):
-            assign = torch.cdist(points, c).argmin(dim=-1)
+            # Exact distances (no matrix-product expansion): at these sizes also the faster.
+            assign = torch.cdist(points, c, compute_mode=EXACT_CDIST).argmin(dim=-1)
             size = points.new_zeros(B, k).scatter_add_(1, assign, ones)
             if done == iters or (previous is not None and torch.equal(assign, previous)):
                 break  # converged: the centres would not move again

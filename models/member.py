@@ -213,8 +213,12 @@ class MemberModule(L.LightningModule):
 
     def configure_optimizers(self):
         lr = self.hparams.lr
+        params = list(self.parameters())
+        # The fused kernel (CPU and CUDA): one pass over all parameters, where the default
+        # loops over them; on CPU it is most of the optimiser step's time saved.
+        fused = all(p.device.type in ("cpu", "cuda") for p in params)
         optimizer = torch.optim.AdamW(
-            self.parameters(), lr=lr, weight_decay=self.hparams.weight_decay
+            params, lr=lr, weight_decay=self.hparams.weight_decay, fused=fused or None
         )
         settings = read(ScheduleSettings, self.hparams.get("schedule"), "schedule")
         if settings.kind == "step":

@@ -172,18 +172,18 @@ def test_mode_loss_does_not_reach_the_dense_lane_scores():
 
 
 def test_split_layers_equal_the_layers_on_the_concatenation():
-    """linear_on_parts and the refinement's trajectory GRU (past once per sample) compute
-    what LAformer's layers compute on the concatenated inputs."""
-    from models.laformer.aggregator import linear_on_parts
+    """concat_linear (the dense scorer's layers) and the refinement's trajectory GRU (past
+    once per sample) compute what LAformer's layers compute on the concatenated inputs."""
     from models.laformer.member import LAformerMember
-    from models.layers import POSITION_SCALE
+    from models.layers import POSITION_SCALE, concat_linear
 
     torch.manual_seed(3)
     linear = nn.Linear(2 + 3 + 4, 5)
     per_sample, a, b = torch.randn(2, 2), torch.randn(6, 3), torch.randn(6, 4)
     batch = torch.tensor([0, 0, 1, 1, 1, 0])
     expected = linear(torch.cat([per_sample[batch], a, b], -1))
-    torch.testing.assert_close(linear_on_parts(linear, per_sample, [a, b], batch), expected)
+    parts = [(per_sample, batch), (a, None), (b, None)]
+    torch.testing.assert_close(concat_linear(linear, parts), expected)
 
     decoder = LAformerMember(hidden=16).decoder
     data = random_batch(2, seed=6)

@@ -33,7 +33,7 @@ from models.laformer.routes import (
 )
 from models.laformer.transformer import LaneGroups, LaneLayer, SetLayer
 from models.lane_path import CUE_FEATURES, path_cues
-from models.layers import MLP, NEG_INF
+from models.layers import MLP, NEG_INF, concat_linear
 
 _MASS_FLOOR = 1e-4  # keeps log(score mass) finite on a route the scoring ignores
 
@@ -73,17 +73,6 @@ class Routes:
     route_logits: torch.Tensor  # [B, C] unusable routes at NEG_INF
 
 
-def linear_on_parts(linear: nn.Linear, per_sample, rows: list[torch.Tensor], batch) -> torch.Tensor:
-    """``linear(cat([per_sample[batch], *rows], -1))`` without the concatenation: its weight
-    split by part, the per-sample part [B, .] projected once per sample. rows: [N, .]."""
-    widths = [per_sample.shape[-1], *(r.shape[-1] for r in rows)]
-    weights = linear.weight.split(widths, dim=1)
-    out = (per_sample @ weights[0].T + linear.bias)[batch]
-    for row, weight in zip(rows, weights[1:], strict=True):
-        out = out + row @ weight.T
-    return out
-
-
 def layer_mlp(in_dim: int, out_dim: int) -> nn.Sequential:
     """Linear -> LayerNorm -> ReLU (LAformer's MLP block)."""
     return nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
@@ -117,8 +106,9 @@ class DenseLaneAggregator(nn.Module):
         attended = lanes + self.lane_attention(lanes, groups, memory, memory.new_ones(B, 1) > 0)
         # DecoderResCat on [target, vector, attended]: out([x, hidden(x)]).
         first, norm_relu = self.dense_hidden[0], self.dense_hidden[1:]
-        hidden = norm_relu(linear_on_parts(first, target, [lanes, attended], groups.batch))
-        logits = linear_on_parts(self.dense_out, target, [lanes, attended, hidden], groups.batch)
+        parts = [(target, groups.batch), (lanes, None), (attended, None)]
+        hidden = norm_relu(concat_linear(first, parts))
+        logits = concat_linear(self.dense_out, [*parts, (hidden, None)])
         padded, _ = to_dense_batch(logits, groups.batch, fill_value=NEG_INF, batch_size=B)
         return torch.log_softmax(padded.transpose(1, 2), dim=-1)
 

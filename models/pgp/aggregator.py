@@ -23,7 +23,7 @@ from torch_geometric.utils import to_dense_batch
 from common.errors import ModelError
 from common.settings import setting
 from data.batch import SceneBatch
-from models.layers import MLP, NEG_INF, maybe_dropout
+from models.layers import MLP, NEG_INF, concat_linear, gather_rows, maybe_dropout
 from models.pgp.encoder import GraphEncoding
 
 GOAL = 0  # column of the goal ("stop here") option in the policy table
@@ -99,14 +99,20 @@ class Policy(nn.Module):
             ]
         )
         slot, dest = out_edge_table(src, dst, Nl)
-        ctx = target[batch.lanes_batch]
+        # Both scorers' first layers read concatenations ([node, target] and [source node,
+        # destination node, target, edge kind]): each part is projected once per node (or
+        # target) and gathered per edge (models.layers.concat_linear).
+        owner = batch.lanes_batch
+        goal_in = concat_linear(self.goal_scorer[0], [(nodes, None), (target, owner)])
         logits = nodes.new_full(dest.shape, NEG_INF)
-        logits[:, GOAL] = self.goal_scorer(torch.cat([nodes, ctx], dim=-1)).squeeze(-1)
+        logits[:, GOAL] = self.goal_scorer.after_first(goal_in).squeeze(-1)
         if src.numel():
-            edge_in = torch.cat(
-                [nodes[src], nodes[dst], ctx[src], F.one_hot(kind, 2).to(nodes.dtype)], dim=-1
+            kinds = torch.eye(2, dtype=nodes.dtype, device=nodes.device)
+            parts = [(nodes, src), (nodes, dst), (target, gather_rows(owner, src)), (kinds, kind)]
+            edge_in = concat_linear(self.edge_scorer[0], parts)
+            logits = logits.index_put(
+                (src, slot), self.edge_scorer.after_first(edge_in).squeeze(-1)
             )
-            logits = logits.index_put((src, slot), self.edge_scorer(edge_in).squeeze(-1))
         return torch.log_softmax(logits, dim=-1), dest
 
 
@@ -167,10 +173,10 @@ def traverse(
             key = key * width
             continue
         # Inverse-CDF draw of an edge slot (a multinomial per row, several times faster).
-        row = cum[current]
+        row = gather_rows(cum, current)
         u = torch.rand(row.shape[0], 1, generator=generator, device=row.device) * row[:, -1:]
         choice = (u > row).sum(-1).clamp(max=width - 1)
-        nxt = dest[current, choice]
+        nxt = dest.view(-1).index_select(0, current * width + choice)
         choice = torch.where(alive, choice, torch.zeros_like(choice))
         key = key * width + choice
         alive = alive & (nxt >= 0)
@@ -222,15 +228,16 @@ class TraversalAttention(nn.Module):
         scale = (W // H) ** -0.5
         position = self.position.weight[:L]
         query = self.q(target).view(-1, 1, H, W // H)  # [B, 1, H, d]
-        node_score = (self.k(nodes).view(-1, H, W // H) * query[node_owner, 0]).sum(-1)
+        node_query = gather_rows(query[:, 0], node_owner)
+        node_score = (self.k(nodes).view(-1, H, W // H) * node_query).sum(-1)
         # k's bias is in node_score: positions add only their projection.
         pos_key = (position @ self.k.weight.T).view(1, L, H, W // H)
         pos_score = (query * pos_key).sum(-1)  # [B, L, H]
         index = visited.clamp(min=0)
-        score = (node_score[index] + pos_score[owner]) * scale  # [U, L, H]
-        weight = torch.softmax(score.masked_fill(~valid.unsqueeze(-1), NEG_INF), dim=1)
+        score = (gather_rows(node_score, index) + gather_rows(pos_score, owner)) * scale
+        weight = torch.softmax(score.masked_fill(~valid.unsqueeze(-1), NEG_INF), dim=1)  # [U, L, H]
         weight = self.drop(weight) * valid.any(-1).view(U, 1, 1)
-        values = self.v(nodes).view(-1, H, W // H)[index]  # [U, L, H, d]
+        values = gather_rows(self.v(nodes).view(-1, H, W // H), index)  # [U, L, H, d]
         pos_value = (position @ self.v.weight.T).view(L, H, W // H)
         context = torch.einsum("ulh,ulhd->uhd", weight, values)
         return (context + torch.einsum("ulh,lhd->uhd", weight, pos_value)).reshape(U, W)

@@ -19,7 +19,7 @@ from torch import nn
 
 from common.settings import setting
 from data.batch import FUTURE_STEPS, SceneBatch
-from models.layers import POSITION_SCALE, maybe_dropout
+from models.layers import POSITION_SCALE, concat_linear, maybe_dropout
 from models.member import MemberOutput
 from models.pgp.aggregator import Draws, Traversals
 from models.pgp.encoder import GraphEncoding
@@ -64,10 +64,9 @@ class LVMDecoder(nn.Module):
         then summed per sample with the z term: the same layer, without repeating its
         inputs 1000 times."""
         S = z.shape[0] // target.shape[0]
-        sizes = [target.shape[1], context.shape[1], z.shape[1]]
-        w_target, w_context, w_z = self.hidden.weight.split(sizes, dim=1)
-        pre = (target @ w_target.T).repeat_interleave(S, 0) + (context @ w_context.T)[inverse]
-        hidden = F.leaky_relu(pre + z @ w_z.T + self.hidden.bias)
+        owner = torch.arange(target.shape[0], device=target.device).repeat_interleave(S)
+        pre = concat_linear(self.hidden, [(target, owner), (context, inverse), (z, None)])
+        hidden = F.leaky_relu(pre)
         return self.out(self.dec_drop(hidden)) * POSITION_SCALE
 
     def forward(

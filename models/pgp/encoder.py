@@ -25,6 +25,7 @@ from data.batch import SceneBatch
 from models.layers import (
     POSITION_SCALE,
     GRUEncoder,
+    gather_rows,
     maybe_dropout,
     scale_motion,
     with_mask_channel,
@@ -77,10 +78,11 @@ class NodeGraphAttention(nn.Module):
 
     def forward(self, nodes: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
         src, dst = edges
-        score = (self.q(nodes)[dst] * self.k(nodes)[src]).sum(-1) / nodes.shape[1] ** 0.5
+        query, key = gather_rows(self.q(nodes), dst), gather_rows(self.k(nodes), src)
+        score = (query * key).sum(-1) / nodes.shape[1] ** 0.5
         weight = self.drop(edge_softmax(score, dst, num_nodes=nodes.shape[0]))
         message = torch.zeros_like(nodes).index_add_(
-            0, dst, weight.unsqueeze(-1) * self.v(nodes)[src]
+            0, dst, weight.unsqueeze(-1) * gather_rows(self.v(nodes), src)
         )
         return nodes + self.out(message)
 
@@ -125,10 +127,11 @@ class GraphEncoder(nn.Module):
         agents = self.drop(agents + self.agent_type(batch.agents_type))
         a, n = batch.agent_lane_edge_index
         if a.numel():
-            score = (self.a2n_q(nodes)[n] * self.a2n_k(agents)[a]).sum(-1) / nodes.shape[1] ** 0.5
+            query, key = gather_rows(self.a2n_q(nodes), n), gather_rows(self.a2n_k(agents), a)
+            score = (query * key).sum(-1) / nodes.shape[1] ** 0.5
             weight = self.a2n_drop(edge_softmax(score, n, num_nodes=nodes.shape[0]))
             message = torch.zeros_like(nodes).index_add_(
-                0, n, weight.unsqueeze(-1) * self.a2n_v(agents)[a]
+                0, n, weight.unsqueeze(-1) * gather_rows(self.a2n_v(agents), a)
             )
             nodes = nodes + self.a2n_out(message)
         return GraphEncoding(target=target, nodes=self.graph_layers(batch, nodes))
