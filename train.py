@@ -290,7 +290,7 @@ def _train(cfg: DictConfig, member_dir: Path, label: str, lock: FolderLock) -> P
             f"bad trainer setting for this data: {' '.join(str(error).split())} (fix the "
             "trainer.* overrides)"
         ) from error
-    fit_seconds = time.perf_counter() - start
+    fit_seconds = throughput.earlier_fit_seconds + time.perf_counter() - start  # + before a resume
     if not trainer.is_global_zero:  # under DDP only rank 0 writes the member
         return member_dir
 

@@ -77,12 +77,27 @@ class LogLines(ProgressBar):
 class Throughput(Callback):
     """Training samples per second over the fitted epochs: from each epoch's start to its
     last training batch's end, so loading, collating, forward, backward and the optimiser
-    step count, and the epoch-end validation and checkpoints do not."""
+    step count, and the epoch-end validation and checkpoints do not. Its counts and
+    ``earlier_fit_seconds`` (the wall time of the fit before a resume) travel in last.ckpt,
+    so a resumed member reports its whole fit."""
 
     def __init__(self) -> None:
         self.samples = 0
         self.seconds = 0.0
+        self.earlier_fit_seconds = 0.0
         self._start = self._last = 0.0
+        self._fit_start = time.perf_counter()
+
+    def on_fit_start(self, trainer, pl_module) -> None:
+        self._fit_start = time.perf_counter()
+
+    def state_dict(self) -> dict:
+        fit_seconds = self.earlier_fit_seconds + time.perf_counter() - self._fit_start
+        return {"samples": self.samples, "seconds": self.seconds, "fit_seconds": fit_seconds}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.samples, self.seconds = int(state["samples"]), float(state["seconds"])
+        self.earlier_fit_seconds = float(state["fit_seconds"])
 
     def on_train_epoch_start(self, trainer, pl_module) -> None:
         self._start = self._last = time.perf_counter()

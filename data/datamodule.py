@@ -14,6 +14,7 @@ from pathlib import Path
 
 import lightning as L
 import numpy as np
+import torch
 from torch.utils.data import DataLoader
 
 from common.errors import DataError
@@ -190,10 +191,14 @@ class NuScenesDataModule(L.LightningDataModule):
     def _loader(self, split: str, train: bool = False) -> DataLoader:
         dataset = self.dataset(split)
         sampler = None
+        seed = int(os.environ.get("PL_GLOBAL_SEED", 0))  # set by L.seed_everything
         if train:  # shuffled and flipped per (seed, epoch): resumable runs repeat them
-            seed = int(os.environ.get("PL_GLOBAL_SEED", 0))  # set by L.seed_everything
             sampler = EpochSampler(len(dataset), self.flip_prob, seed, self._current_epoch)
             dataset = RandomFlip(dataset, self.flip_prob)
+        # Its own generator: each iterator draws a base seed (for workers), and from the
+        # global RNG that draw would shift the epoch's training draws (PGP's traversals,
+        # dropout) by whether Lightning made the iterator before the epoch's reseed (a
+        # run's first epoch, a resumed run's) or after it (every later epoch).
         return DataLoader(
             dataset,
             batch_size=self.per_device_batch_size,
@@ -203,6 +208,7 @@ class NuScenesDataModule(L.LightningDataModule):
             collate_fn=collate_scenes,
             pin_memory=self.pin_memory,
             persistent_workers=self.num_workers > 0,
+            generator=torch.Generator().manual_seed(seed),
             worker_init_fn=freeze_inherited_heap if self.num_workers > 0 else None,
         )
 

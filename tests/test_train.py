@@ -169,12 +169,15 @@ def test_dropout_variant_writes_distinct_passes(root):
 
 def test_killed_run_resumes_to_the_same_result(tmp_path, tiny_world, capsys):
     """SIGKILL mid-epoch, rerun: resumes from last.ckpt and ends like an uninterrupted run.
-    Only the killed run needs a process of its own; the three runs share one world and cache."""
+    PGP: its training forward draws traversals from the global RNG, so the resumed epoch
+    must see the same draws (Lightning makes a resumed run's first loader before the
+    epoch's reseed, later ones after it). Only the killed run needs a process of its own;
+    the three runs share one world and cache."""
     common = [
         *FAST[:-1],
         f"data.dataroot={tiny_world}",
         f"data.cache_root={tmp_path / 'cache'}",
-        "model=lapred",
+        "model=pgp",
         "seed=1",
         "model.max_epochs=3",
     ]
@@ -187,9 +190,10 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, tiny_world, capsys):
     kill = "extra_callbacks=[{_target_: tests.helpers.KillMidEpoch, epoch: 2, batch: 1}]"
     killed = run_cli("train.py", f"paths.root={tmp_path / 'killed'}", *common, kill)
     assert killed.returncode != 0
-    member = tmp_path / "killed" / "members" / "lapred" / "deterministic" / "seed=1"
+    member = tmp_path / "killed" / "members" / "pgp" / "deterministic" / "seed=1"
     last = torch.load(member / "checkpoints" / "last.ckpt", weights_only=True, map_location="cpu")
     assert last["epoch"] == 1  # the last finished epoch, whether or not it was the best
+    (before,) = [v["fit_seconds"] for k, v in last["callbacks"].items() if "Throughput" in k]
     assert not (member / "member.yaml").exists()  # not mistaken for complete
     capsys.readouterr()
     assert in_process(tmp_path / "killed") == member
@@ -199,6 +203,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, tiny_world, capsys):
     assert a["last_val_metrics"] and a["last_val_metrics"] == pytest.approx(
         b["last_val_metrics"], abs=1e-6
     )
+    assert b["fit_seconds"] > before > 0  # the whole fit, the killed run's epochs included
 
 
 def test_checkpoints_load_without_pickle(root):
