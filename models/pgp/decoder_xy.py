@@ -61,8 +61,8 @@ class LVMDecoder(nn.Module):
 
         Its first layer is linear, so it is applied to the target once per target and to
         the context once per distinct traversal (context [U, D], inverse [B * S] into it),
-        then summed per sample with the z term: the same layer, without repeating its
-        inputs 1000 times."""
+        then summed per sample with the z term (models.layers.concat_linear): the same
+        layer, without repeating its inputs 1000 times."""
         S = z.shape[0] // target.shape[0]
         owner = torch.arange(target.shape[0], device=target.device).repeat_interleave(S)
         pre = concat_linear(self.hidden, [(target, owner), (context, inverse), (z, None)])
