@@ -113,13 +113,15 @@ def member_lanes(root: Path, seeds: int, decoder: str) -> list[list[list[str]]]:
 
 
 def dropout_lanes(root: Path, decoder: str) -> list[list[list[str]]]:
-    """One MC-dropout variant per family: PGP's and LAformer's (the longer ones) in a lane of
-    their own, LaPred's before the reports and Tables in the other (see main)."""
+    """One MC-dropout variant per family, as two lanes of about equal work: LAformer's and
+    LaPred's in the background, PGP's after the reports and Tables in the other (see main).
+    Measured on a 2-core machine (78f3edd): LAformer's 248 s + LaPred's 64 s there, the
+    reports, Table I and Fig. 2 (102 s) + PGP's 201 s here."""
     pgp, laformer, lapred = (
         member_overrides(root, decoder, model, 0, "dropout")
         for model in ("pgp", "laformer", "lapred")
     )
-    return [[pgp, laformer], [lapred]]
+    return [[laformer, lapred], [pgp]]
 
 
 def start_lane(lane: list[list[str]]) -> subprocess.Popen:
@@ -202,14 +204,13 @@ def main() -> None:
         report(timings, root)
         finish(root, timings, started)
         return
-    # The MC-dropout variants only Table II reads: PGP's and LAformer's train in the background
-    # while this process trains LaPred's, then reports and evaluates what needs only the
-    # deterministic members (two cores, both busy).
+    # The MC-dropout variants only Table II reads: LAformer's and LaPred's train in the
+    # background while this process reports and evaluates what needs only the deterministic
+    # members, then trains PGP's (two cores, both busy).
     background, foreground = dropout_lanes(root, args.decoder)
     print("\n=== MC-dropout variants, beside the reports, Table I and Fig. 2 ===", flush=True)
     phase = time.perf_counter()
     lane = start_lane(background)
-    timings["train MC-dropout lapred"] = run_lanes("MC-dropout variant of LaPred", [foreground])
     report(timings, root)
     results = root / "results"
     evaluate(
@@ -229,6 +230,7 @@ def main() -> None:
         "experiment=proposal_sweep",
         f"experiment.max_members_per_family={args.seeds}",
     )
+    timings["train MC-dropout pgp"] = run_lanes("MC-dropout variant of PGP", [foreground])
     if lane.wait() != 0:
         print(f"demo: training the MC-dropout variants failed (exit {lane.returncode}).")
         sys.exit(lane.returncode)

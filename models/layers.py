@@ -206,35 +206,76 @@ def batched_kmeans(
     Starts from ``starts`` [B, k, D] when given, else from farthest points (deterministic
     given the points); a cluster that empties keeps its previous centre. Runs without
     gradients: callers recompute the centres from the assignment so that gradients flow
-    through the member points.
+    through the member points. On CPU the rounds run in numba (models/cpu_kernels.py,
+    the same iterates); ``lloyd_rounds`` is the torch reference and the GPU path.
     """
     with torch.no_grad():
-        B, S, D = points.shape
-        k = min(k, S)
-        if starts is not None:
-            c = starts.detach()[:, :k]
-        else:
-            rows = torch.arange(B, device=points.device)
-            centres = [points[:, 0]]
-            nearest = torch.cdist(points, centres[0].unsqueeze(1)).squeeze(-1)
-            for _ in range(1, k):
-                centres.append(points[rows, nearest.argmax(dim=1)])
-                step = torch.cdist(points, centres[-1].unsqueeze(1)).squeeze(-1)
-                nearest = torch.minimum(nearest, step)
-            c = torch.stack(centres, dim=1)  # [B, k, D]
-        ones = points.new_ones(B, S)
-        previous = None
-        for done in range(iters + 1):
-            # Exact distances (no matrix-product expansion): at these sizes also the faster.
-            assign = torch.cdist(points, c, compute_mode=EXACT_CDIST).argmin(dim=-1)
-            size = points.new_zeros(B, k).scatter_add_(1, assign, ones)
-            if done == iters or (previous is not None and torch.equal(assign, previous)):
-                break  # converged: the centres would not move again
-            previous = assign
-            index = assign.unsqueeze(-1).expand(-1, -1, D)
-            sums = points.new_zeros(B, k, D).scatter_add_(1, index, points)
-            c = torch.where(size.unsqueeze(-1) > 0, sums / size.clamp(min=1).unsqueeze(-1), c)
+        k = min(k, points.shape[1])
+        c = starts.detach()[:, :k] if starts is not None else farthest_starts(points, k)
+        if points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64):
+            from models.cpu_kernels import lloyd_from_starts  # numba: import when used
+
+            return lloyd_from_starts(points, c, iters)
+        return lloyd_rounds(points, c, iters)
+
+
+def farthest_starts(points: torch.Tensor, k: int) -> torch.Tensor:
+    """Each sample's first point, then repeatedly the point farthest from those chosen."""
+    rows = torch.arange(points.shape[0], device=points.device)
+    centres = [points[:, 0]]
+    nearest = torch.cdist(points, centres[0].unsqueeze(1)).squeeze(-1)
+    for _ in range(1, k):
+        centres.append(points[rows, nearest.argmax(dim=1)])
+        step = torch.cdist(points, centres[-1].unsqueeze(1)).squeeze(-1)
+        nearest = torch.minimum(nearest, step)
+    return torch.stack(centres, dim=1)  # [B, k, D]
+
+
+def lloyd_rounds(
+    points: torch.Tensor, c: torch.Tensor, iters: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Lloyd's rounds from centres c [B, k, D] until no sample's assignment changes."""
+    B, S, D = points.shape
+    k = c.shape[1]
+    ones = points.new_ones(B, S)
+    previous = None
+    for done in range(iters + 1):
+        # Exact distances (no matrix-product expansion): at these sizes also the faster.
+        assign = torch.cdist(points, c, compute_mode=EXACT_CDIST).argmin(dim=-1)
+        size = points.new_zeros(B, k).scatter_add_(1, assign, ones)
+        if done == iters or (previous is not None and torch.equal(assign, previous)):
+            break  # converged: the centres would not move again
+        previous = assign
+        index = assign.unsqueeze(-1).expand(-1, -1, D)
+        sums = points.new_zeros(B, k, D).scatter_add_(1, index, points)
+        c = torch.where(size.unsqueeze(-1) > 0, sums / size.clamp(min=1).unsqueeze(-1), c)
     return assign, size.long(), c
+
+
+def nearest_points(queries: torch.Tensor, centres: torch.Tensor):
+    """Each query's nearest centre in its own sample: queries [B, Q, 2], centres [B, V, 2]
+    (V >= 1) -> (squared distance [B, Q], index [B, Q]; the first on ties). No gradients.
+    On CPU in numba (models/cpu_kernels.py, the same values); ``nearest_points_torch`` is
+    the reference and the GPU path."""
+    with torch.no_grad():
+        if queries.device.type == "cpu" and queries.dtype in (torch.float32, torch.float64):
+            from models.cpu_kernels import nearest_points as kernel  # numba: import when used
+
+            return kernel(queries, centres)
+        return nearest_points_torch(queries, centres)
+
+
+def nearest_points_torch(queries: torch.Tensor, centres: torch.Tensor, chunk: int = 16):
+    """``nearest_points`` in torch, ``chunk`` queries at a time so that [B, chunk, V] stays
+    small."""
+    cx, cy = centres[..., 0].unsqueeze(1), centres[..., 1].unsqueeze(1)  # [B, 1, V]
+    squared, index = [], []
+    for part in queries.split(chunk, dim=1):
+        dx, dy = part[..., 0:1] - cx, part[..., 1:2] - cy
+        d2, nearest = (dx * dx + dy * dy).min(-1)
+        squared.append(d2)
+        index.append(nearest)
+    return torch.cat(squared, 1), torch.cat(index, 1)
 
 
 def cluster_means(points: torch.Tensor, assign: torch.Tensor, k: int) -> torch.Tensor:

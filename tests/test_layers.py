@@ -1,11 +1,20 @@
 """The shared layers' restructured forms compute what the plain ones do, values and
 gradients: gather_rows is indexing, concat_linear a Linear on the concatenation, last_valid
-the row at its last valid step."""
+the row at its last valid step; batched_kmeans's numba rounds are its torch ones."""
 
 import torch
 from torch import nn
 
-from models.layers import concat_linear, gather_rows, last_valid
+from models.cpu_kernels import lloyd_from_starts
+from models.layers import (
+    batched_kmeans,
+    concat_linear,
+    gather_rows,
+    last_valid,
+    lloyd_rounds,
+    nearest_points,
+    nearest_points_torch,
+)
 
 
 def test_gather_rows_is_indexing_forward_and_backward():
@@ -44,3 +53,43 @@ def test_last_valid_reads_each_rows_last_valid_step():
     mask = torch.tensor([[True, False, True, False], [False, False, False, False]])
     # Row 0: step 2 (a gap before it does not matter); row 1 has none: step 0.
     assert last_valid(seq, mask).flatten().tolist() == [2.0, 4.0]
+
+
+def test_numba_kmeans_rounds_are_the_torch_rounds():
+    """Same assignment, sizes and centres as the torch reference: from random starts, at an
+    iteration cap that stops some samples before they converge, with a start that empties
+    (the far-away centre of sample 1 keeps its place), in float32 and float64."""
+    g = torch.Generator().manual_seed(3)
+    points = torch.randn(6, 40, 8, generator=g).cumsum(-1) * 3
+    starts = points[:, torch.randperm(40, generator=g)[:5]].clone()
+    starts[1, 4] = 1e3  # no point is nearest to it: the cluster stays empty
+    for iters in (0, 1, 2, 20):
+        for dtype in (torch.float32, torch.float64):
+            x, c = points.to(dtype), starts.to(dtype)
+            expected = lloyd_rounds(x, c, iters)
+            got = lloyd_from_starts(x, c, iters)
+            assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1])
+            assert torch.equal(got[2], expected[2])
+            assert got[1][1, 4] == 0 and torch.equal(got[2][1, 4], c[1, 4])
+    # batched_kmeans takes the numba rounds on CPU: still the reference's result
+    assert torch.equal(
+        batched_kmeans(points, 5, 20, starts)[2], lloyd_rounds(points, starts, 20)[2]
+    )
+    assert torch.equal(starts[1, 4], torch.full((8,), 1e3))  # the caller's starts untouched
+
+
+def test_numba_nearest_points_are_the_torch_search():
+    """The same squared distances and indices as the torch reference, with a tie (the lower
+    index wins), a far padding slot and a NaN query (propagated, as torch's min does)."""
+    g = torch.Generator().manual_seed(4)
+    queries = torch.randn(3, 50, 2, generator=g) * 20
+    centres = torch.randn(3, 30, 2, generator=g) * 20
+    centres[0, 7] = centres[0, 3]  # a tie: index 3 must win
+    queries[0, 0] = centres[0, 3] + 0.01
+    centres[1, 29] = 1e6
+    queries[2, 5, 0] = float("nan")
+    got_squared, got_index = nearest_points(queries, centres)
+    expected_squared, expected_index = nearest_points_torch(queries, centres)
+    torch.testing.assert_close(got_squared, expected_squared, equal_nan=True, rtol=0, atol=0)
+    assert torch.equal(got_index, expected_index)
+    assert got_index[0, 0] == 3 and got_squared[2, 5].isnan()

@@ -25,7 +25,7 @@ from common.settings import setting
 from data.batch import FUTURE_STEPS, SceneBatch
 from models.laformer.aggregator import LaneScores
 from models.laformer.encoder import LaneScene
-from models.layers import MLP, POSITION_SCALE, maybe_dropout
+from models.layers import MLP, POSITION_SCALE, maybe_dropout, nearest_points
 from models.member import MemberOutput
 
 _FAR = 1e6  # metres: where padded lane slots are put when looking for the nearest vector
@@ -164,15 +164,9 @@ class LaplaceGRUDecoder(nn.Module):
             return traj.new_zeros(B, Fm, 2 * T)
         # Padding slots sit far away, so they are never the nearest of a real vector.
         centres = torch.where(lane_mask.unsqueeze(-1), centres, centres.new_tensor(_FAR))
-        cx, cy = centres[..., 0].unsqueeze(1), centres[..., 1].unsqueeze(1)  # [B, 1, V]
-        squared, nearest = [], []
-        for t in range(T):  # step by step: [B, F, V] stays small (the whole is ~4 M floats)
-            dx, dy = traj[:, :, t, 0:1] - cx, traj[:, :, t, 1:2] - cy
-            d2, index = (dx * dx + dy * dy).min(-1)  # [B, F]
-            squared.append(d2)
-            nearest.append(index)
-        dist = torch.stack(squared, -1).sqrt()  # [B, F, T]
-        nearest = torch.stack(nearest, 1)  # [B, T, F]
+        squared, nearest = nearest_points(traj.reshape(B, Fm * T, 2), centres)
+        dist = squared.view(B, Fm, T).sqrt()
+        nearest = nearest.view(B, Fm, T).transpose(1, 2)  # [B, T, F]
         score = lane_log_prob.gather(2, nearest).transpose(1, 2)  # [B, F, T]
         has = lane_mask.any(1).view(B, 1, 1)
         score = (score.clamp(min=-10.0) / 5.0) * has
