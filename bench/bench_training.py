@@ -110,14 +110,14 @@ def parameters(families, root: Path) -> list[dict]:
     return rows
 
 
-def timed_step(model, optimiser, batch) -> float:
-    """Seconds of one optimiser step: forward, loss, backward, AdamW."""
-    start = time.perf_counter()
+def timed_step(model, optimiser, batch, clock=time.perf_counter) -> float:
+    """Seconds of one optimiser step (forward, loss, backward, AdamW) by ``clock``."""
+    start = clock()
     loss = model.losses(batch, model(batch))["loss"]
     optimiser.zero_grad()
     loss.backward()
     optimiser.step()
-    return time.perf_counter() - start
+    return clock() - start
 
 
 def official_step(families, root: Path, batch_size: int, steps: int) -> list[dict]:

@@ -7,7 +7,8 @@
 Each step runs in its own process, so its peak memory (max RSS, from wait4)
 is its own. Steps: world generation, preprocessing, training per family (throughput at
 the demo's settings, side by side with --baseline, an older checkout, when given;
-parameters at both scales; the official step), the sampler table at nuScenes val scale, and evaluate.py on 4x_mixed
+parameters at both scales; the official step), the numba kernels in the training step against
+their torch references, the sampler table at nuScenes val scale, and evaluate.py on 4x_mixed
 (needs the demo's members under --root; skipped with a note otherwise).
 Results go to <root>/bench/results.json; --write renders the markdown file.
 """
@@ -145,6 +146,11 @@ def collect(
             epochs=2 if quick else 3,
             repeats=1 if quick else repeats,
         )
+    if "kernels" in steps:
+        print("== numba kernels in the training step (PGP, LAformer)", flush=True)
+        results["kernels"] = run_module(
+            "bench.bench_kernels", root=str(root), steps=10 if quick else 30
+        )
     if "samplers" in steps:
         print("== samplers at nuScenes val scale", flush=True)
         results["samplers"] = run_module(
@@ -234,6 +240,45 @@ def _training(results: dict) -> list[str]:
     ]
 
 
+def _kernels(results: dict) -> list[str]:
+    k = results["kernels"]
+    rows = [
+        [
+            r["family"],
+            r["batch"],
+            f"{r['numba_ms']:.1f}",
+            f"{r['torch_ms']:.1f}",
+            f"{r['ratio']:.3f}x",
+            " to ".join(f"{q:.3f}" for q in (r["ratio_quartiles"][0], r["ratio_quartiles"][2])),
+        ]
+        for r in k["rows"]
+    ]
+    return [
+        "## Numba kernels in the training step",
+        "",
+        "models/cpu_kernels.py (PGP's k-means rounds, LAformer's nearest lane vector) against "
+        "their torch references (`models.layers.CPU_KERNELS = False`), on the same demo-world "
+        f"batches in one process, {k['threads']} torch thread: one training step (forward, "
+        "loss, backward, AdamW) each way per batch, alternating, from the same weights; "
+        f"thread CPU time, medians over {k['rows'][0]['steps']} batches "
+        "(`python bench/bench_kernels.py`). The values are the same bit for bit "
+        "(tests/test_layers.py).",
+        "",
+        table(
+            [
+                "family",
+                "batch",
+                "step ms (numba)",
+                "step ms (torch)",
+                "ratio",
+                "per-batch ratio, quartiles",
+            ],
+            rows,
+            align="lrrrrr",
+        ),
+    ]
+
+
 def _samplers(results: dict) -> list[str]:
     s = results["samplers"]
     cfg, summary, one = s["config"], s["summary"], s["numba_one_off"]
@@ -311,6 +356,7 @@ def _predictor(results: dict) -> list[str]:
 SECTIONS = {
     "generation": _generation,
     "training": _training,
+    "kernels": _kernels,
     "samplers": _samplers,
     "evaluate": _evaluate,
     "predictor": _predictor,

@@ -21,6 +21,10 @@ NEG_INF = -1e9  # finite, so a fully masked row gives a uniform softmax instead 
 STEP_SECONDS = 0.5  # 2 Hz futures
 MIN_MASS = 1e-4  # probability floor of a proposal: ensembles read zero weight as padding
 EXACT_CDIST = "donot_use_mm_for_euclid_dist"  # torch.cdist's differences, not |a|² - 2ab + |b|²
+# The numba kernels of models/cpu_kernels.py on CPU; False runs their torch references there
+# too (the same values: bench/bench_kernels.py times the two side by side).
+CPU_KERNELS = True
+CPU_DTYPES = (torch.float32, torch.float64)  # what the kernels are compiled for
 
 
 def maybe_dropout(p: float) -> nn.Module:
@@ -212,7 +216,7 @@ def batched_kmeans(
     with torch.no_grad():
         k = min(k, points.shape[1])
         c = starts.detach()[:, :k] if starts is not None else farthest_starts(points, k)
-        if points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64):
+        if CPU_KERNELS and points.device.type == "cpu" and points.dtype in CPU_DTYPES:
             from models.cpu_kernels import lloyd_from_starts  # numba: import when used
 
             return lloyd_from_starts(points, c, iters)
@@ -258,7 +262,7 @@ def nearest_points(queries: torch.Tensor, centres: torch.Tensor):
     On CPU in numba (models/cpu_kernels.py, the same values); ``nearest_points_torch`` is
     the reference and the GPU path."""
     with torch.no_grad():
-        if queries.device.type == "cpu" and queries.dtype in (torch.float32, torch.float64):
+        if CPU_KERNELS and queries.device.type == "cpu" and queries.dtype in CPU_DTYPES:
             from models.cpu_kernels import nearest_points as kernel  # numba: import when used
 
             return kernel(queries, centres)
