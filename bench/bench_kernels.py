@@ -32,11 +32,11 @@ def step_times(family: str, root: Path, steps: int) -> dict:
     import torch
 
     import models.layers as layers
-    from bench.bench_training import _member, timed_step
+    from bench.bench_training import build_member, timed_step
     from common.settings import build
 
     L.seed_everything(0, verbose=False)
-    cfg, model = _member(family, "demo", root)  # the demo's member and batch
+    cfg, model = build_member(family, "demo", root)  # the demo's member and batch
     datamodule = build(cfg.data, "data")
     datamodule.prepare_data()
     datamodule.setup("fit")

@@ -79,7 +79,7 @@ def throughput(checkouts: list[Path], families, root: Path, epochs: int, repeats
     return rows
 
 
-def _member(family: str, scale: str, root: Path, batch_size: int | None = None):
+def build_member(family: str, scale: str, root: Path, batch_size: int | None = None):
     """The member and datamodule train.py would build for ``family`` at ``scale``."""
     from hydra import compose, initialize_config_dir
 
@@ -102,7 +102,7 @@ def parameters(families, root: Path) -> list[dict]:
     for family in families:
         row = {"family": family}
         for scale in SCALES:
-            cfg, model = _member(family, scale, root)
+            cfg, model = build_member(family, scale, root)
             row[f"{scale}_parameters"] = sum(p.numel() for p in model.parameters())
             row[f"{scale}_batch_size"] = int(cfg.model.batch_size)
             row[f"{scale}_epochs"] = int(cfg.model.max_epochs)
@@ -128,7 +128,7 @@ def official_step(families, root: Path, batch_size: int, steps: int) -> list[dic
 
     rows = []
     for family in families:
-        cfg, model = _member(family, "official", root, batch_size)
+        cfg, model = build_member(family, "official", root, batch_size)
         datamodule = build(cfg.data, "data")
         datamodule.prepare_data()
         batch = next(iter(datamodule.train_dataloader()))
