@@ -55,7 +55,7 @@ def test_last_valid_reads_each_rows_last_valid_step():
     assert last_valid(seq, mask).flatten().tolist() == [2.0, 4.0]
 
 
-def test_numba_kmeans_rounds_are_the_torch_rounds():
+def test_numba_kmeans_rounds_are_the_torch_rounds(monkeypatch):
     """Same assignment, sizes and centres as the torch reference: from random starts, at an
     iteration cap that stops some samples before they converge, with a start that empties
     (the far-away centre of sample 1 keeps its place), in float32 and float64."""
@@ -71,10 +71,19 @@ def test_numba_kmeans_rounds_are_the_torch_rounds():
             assert torch.equal(got[0], expected[0]) and torch.equal(got[1], expected[1])
             assert torch.equal(got[2], expected[2])
             assert got[1][1, 4] == 0 and torch.equal(got[2][1, 4], c[1, 4])
-    # batched_kmeans takes the numba rounds on CPU: still the reference's result
-    assert torch.equal(
-        batched_kmeans(points, 5, 20, starts)[2], lloyd_rounds(points, starts, 20)[2]
+    # batched_kmeans takes the numba rounds on CPU (unless CPU_KERNELS is off): the same result
+    import models.cpu_kernels as kernels
+    import models.layers as layers
+
+    calls = []
+    monkeypatch.setattr(
+        kernels, "lloyd_from_starts", lambda *a: calls.append(1) or lloyd_from_starts(*a)
     )
+    on = batched_kmeans(points, 5, 20, starts)
+    monkeypatch.setattr(layers, "CPU_KERNELS", False)
+    off = batched_kmeans(points, 5, 20, starts)
+    assert len(calls) == 1
+    assert all(torch.equal(a, b) for a, b in zip(on, off, strict=True))
     assert torch.equal(starts[1, 4], torch.full((8,), 1e3))  # the caller's starts untouched
 
 
